@@ -1,0 +1,1 @@
+"""hexapose.daemon: the imperative shell (bus, clock, sockets, threads) around the pure solvers."""

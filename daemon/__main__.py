@@ -1,0 +1,5 @@
+import sys
+
+from hexapose.daemon.cli import main
+
+sys.exit(main())

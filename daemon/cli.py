@@ -1,0 +1,72 @@
+"""The one `hexapose` command.
+
+Each subcommand is a module, in the package that owns the work, with
+``add_subparser(subparsers)`` that registers its parser and sets
+``func=_do_<cmd>``.  A module that fails to import becomes an error stub so the
+other commands still work (cantools' pattern).  Every HexaposeError ends as
+``error: <message>`` and exit code 1, unless ``--debug`` is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Sequence
+
+from hexapose.solvers.errors import HexaposeError
+
+# (module, command name).  Add one line per subcommand; keep the list sorted by command.
+COMMANDS: list[tuple[str, str]] = [
+    ("hexapose.solvers.cli_solve", "solve"),
+]
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("hexapose")
+    except Exception:  # pragma: no cover - not installed
+        return "unknown"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hexapose", description="Closed-form pose daemon for Gough-Stewart hexapods.")
+    parser.add_argument("--version", action="version", version=f"hexapose {_version()}")
+    parser.add_argument("--debug", action="store_true", help="show the full traceback on errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for module_name, command in COMMANDS:
+        try:
+            module = importlib.import_module(module_name)
+            module.add_subparser(sub)
+        except Exception as exc:  # noqa: BLE001 - turn a broken command into a stub, keep the rest
+            stub = sub.add_parser(command, help=f"(unavailable: {exc})")
+            stub.set_defaults(func=_broken(command, exc))
+    return parser
+
+
+def _broken(command: str, exc: Exception):  # type: ignore[no-untyped-def]
+    def run(args: argparse.Namespace) -> int:
+        raise HexaposeError(f"command '{command}' is unavailable: {type(exc).__name__}: {exc}")
+
+    return run
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except HexaposeError as exc:
+        if args.debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""hexapose.replay: the MCAP log format (record, read, recover, replay)."""

@@ -1,0 +1,34 @@
+"""hexapose.solvers: pure functions of (geometry, measurement) -> pose.
+
+No I/O here except :meth:`Geometry.load`.  Conventions in the README.
+"""
+
+from .errors import BusError, ConfigError, GeometryError, HexaposeError, MeasurementError, RecordingError
+from .geometry import Geometry, Leg, PassiveLeg, SensorModel, Workspace, example_names, example_path
+from .ik import inverse_kinematics, inverse_kinematics_batch, leg_direction
+from .measurement import Measurement
+from .pose import Pose
+from .solution import Solution, Status
+
+__all__ = [
+    "BusError",
+    "ConfigError",
+    "Geometry",
+    "GeometryError",
+    "HexaposeError",
+    "Leg",
+    "Measurement",
+    "MeasurementError",
+    "PassiveLeg",
+    "Pose",
+    "RecordingError",
+    "SensorModel",
+    "Solution",
+    "Status",
+    "Workspace",
+    "example_names",
+    "example_path",
+    "inverse_kinematics",
+    "inverse_kinematics_batch",
+    "leg_direction",
+]

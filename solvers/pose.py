@@ -1,0 +1,74 @@
+"""The platform pose (p, R): position of the platform frame's origin in the base
+frame (metres) and orientation as a unit quaternion (w, x, y, z) mapping platform
+coordinates to base coordinates."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from .rotation import Array, matrix_to_quat, matrix_to_rpy, quat_normalize, quat_to_matrix, rpy_to_matrix
+
+
+@dataclass(frozen=True, eq=False)
+class Pose:
+    """Platform pose.
+
+    position: (3,) metres, base frame.  quaternion: (4,) unit, (w, x, y, z),
+    normalised to w >= 0 on construction.  The rotation matrix is cached.
+    """
+
+    position: Array
+    quaternion: Array
+    _R: Array = field(init=False, repr=False, compare=False)
+
+    def __init__(self, position: Sequence[float] | Array, quaternion: Sequence[float] | Array = (1.0, 0.0, 0.0, 0.0)):
+        p = np.array(position, dtype=float).reshape(3)
+        q = quat_normalize(np.array(quaternion, dtype=float).reshape(4))
+        object.__setattr__(self, "position", p)
+        object.__setattr__(self, "quaternion", q)
+        object.__setattr__(self, "_R", quat_to_matrix(q))
+
+    @property
+    def rotation(self) -> Array:
+        """Rotation matrix R (3, 3): platform coordinates -> base coordinates."""
+        return self._R
+
+    @classmethod
+    def from_matrix(cls, position: Sequence[float] | Array, rotation: Array) -> "Pose":
+        return cls(position, matrix_to_quat(np.asarray(rotation, dtype=float)))
+
+    @classmethod
+    def from_rpy(cls, position: Sequence[float] | Array, roll: float, pitch: float, yaw: float) -> "Pose":
+        """Roll-pitch-yaw in radians, R = Rz(yaw) Ry(pitch) Rx(roll)."""
+        return cls.from_matrix(position, rpy_to_matrix(roll, pitch, yaw))
+
+    def rpy(self) -> tuple[float, float, float]:
+        """(roll, pitch, yaw) in radians, R = Rz(yaw) Ry(pitch) Rx(roll)."""
+        return matrix_to_rpy(self._R)
+
+    def transform(self, points: Array) -> Array:
+        """Platform-frame points (..., 3) to base-frame points."""
+        return np.asarray(points) @ self._R.T + self.position
+
+    def distance(self, other: "Pose") -> tuple[float, float]:
+        """(position error in metres, rotation angle between the two in radians)."""
+        dp = float(np.linalg.norm(self.position - other.position))
+        rel = self._R.T @ other._R
+        skew = np.array([rel[2, 1] - rel[1, 2], rel[0, 2] - rel[2, 0], rel[1, 0] - rel[0, 1]])
+        ang = float(np.arctan2(np.linalg.norm(skew), np.trace(rel) - 1.0))
+        return dp, ang
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"position": [float(x) for x in self.position], "quaternion": [float(x) for x in self.quaternion]}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Pose":
+        return cls(d["position"], d["quaternion"])
+
+    def __repr__(self) -> str:
+        p = ", ".join(f"{x:.9g}" for x in self.position)
+        q = ", ".join(f"{x:.9g}" for x in self.quaternion)
+        return f"Pose(position=[{p}], quaternion=[{q}])"

@@ -1,0 +1,37 @@
+"""Shared fixtures: the shipped example geometries and random workspace poses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hexapose.solvers import Geometry, Pose
+from hexapose.solvers.rotation import rpy_to_matrix
+
+
+@pytest.fixture(scope="session")
+def general() -> Geometry:
+    return Geometry.example("general-6-6")
+
+
+@pytest.fixture(scope="session")
+def fig3() -> Geometry:
+    return Geometry.example("fig3-exception")
+
+
+@pytest.fixture(scope="session")
+def planar9() -> Geometry:
+    return Geometry.example("planar-9-leg")
+
+
+def random_poses(geometry: Geometry, n: int, seed: int = 0) -> list[Pose]:
+    """n poses uniform in the geometry's workspace box around its home pose."""
+    rng = np.random.default_rng(seed)
+    ws = geometry.workspace
+    out = []
+    for _ in range(n):
+        dp = rng.uniform(-1, 1, 3) * np.array(ws.position)
+        r, p, y = rng.uniform(-1, 1, 3) * np.array(ws.orientation)
+        R = rpy_to_matrix(r, p, y)
+        out.append(Pose.from_matrix(geometry.home_position + dp, R))
+    return out
