@@ -6,7 +6,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 SOURCES := pyproject.toml $(shell find solvers daemon replay dbc -type f \( -name '*.py' -o -name '*.toml' -o -name '*.dbc' -o -name '*.json' \) 2>/dev/null)
 
-.PHONY: test test-host test-vcan demo install-dev bench clean
+.PHONY: test test-host test-vcan demo install-dev bench clean install install-venv install-files install-units install-config
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -37,3 +37,63 @@ install-dev: $(VENV)/bin/python
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
+
+## install: put hexapose on a controller (run as root): a venv in HEXAPOSE_HOME,
+## the systemd unit, the CAN interface setup, an example config and geometry.
+## PREFIX/DESTDIR aware; `make install CAN_INTERFACE=vcan0` for a bench.
+PREFIX         ?= /usr/local
+DESTDIR        ?=
+SYSCONFDIR     ?= /etc
+SYSTEMDUNITDIR ?= $(PREFIX)/lib/systemd/system
+NETWORKDIR     ?= $(SYSCONFDIR)/systemd/network
+HEXAPOSE_HOME  ?= /opt/hexapose
+CAN_INTERFACE  ?= can0
+# The interpreter the installed venv runs on: the target's own python3, not a
+# developer's pyenv/venv one.
+INSTALL_PYTHON ?= /usr/bin/python3
+# The daemon's shipped example (every key, with its default).
+EXAMPLE_CONFIG ?= daemon/hexapose.example.toml
+EXAMPLE_GEOMETRY ?= solvers/geometries/general-6-6.toml
+
+install: install-venv install-files
+	@echo "installed; now: systemctl daemon-reload && systemctl enable --now systemd-networkd hexapose"
+
+## install-venv: the Python package in $(HEXAPOSE_HOME)/venv (with DESTDIR the
+## venv is built in the staging tree and its paths rewritten to the final ones)
+install-venv:
+	$(INSTALL_PYTHON) -m venv --clear $(DESTDIR)$(HEXAPOSE_HOME)/venv
+	$(DESTDIR)$(HEXAPOSE_HOME)/venv/bin/python -m pip install -q --no-warn-script-location .
+	@if [ -n "$(DESTDIR)" ]; then \
+	  grep -rlF "$(DESTDIR)$(HEXAPOSE_HOME)" $(DESTDIR)$(HEXAPOSE_HOME)/venv/bin $(DESTDIR)$(HEXAPOSE_HOME)/venv/pyvenv.cfg \
+	    | xargs -r sed -i "s|$(DESTDIR)$(HEXAPOSE_HOME)|$(HEXAPOSE_HOME)|g"; fi
+
+## install-files: unit, drop-in, networkd files, config, geometry (no Python)
+install-files: install-units install-config
+
+## install-units: the systemd unit, its interface drop-in, the networkd files
+install-units:
+	install -d $(DESTDIR)$(SYSTEMDUNITDIR)/hexapose.service.d $(DESTDIR)$(NETWORKDIR)
+	sed 's|/opt/hexapose|$(HEXAPOSE_HOME)|g' systemd/hexapose.service > $(DESTDIR)$(SYSTEMDUNITDIR)/hexapose.service
+	sed 's|net-devices-can0\.device|net-devices-$(CAN_INTERFACE).device|' systemd/hexapose.service.d/10-interface.conf \
+	  > $(DESTDIR)$(SYSTEMDUNITDIR)/hexapose.service.d/10-interface.conf
+	chmod 0644 $(DESTDIR)$(SYSTEMDUNITDIR)/hexapose.service $(DESTDIR)$(SYSTEMDUNITDIR)/hexapose.service.d/10-interface.conf
+	install -m 0644 systemd/80-can0.network $(DESTDIR)$(NETWORKDIR)/80-can0.network
+	@if [ "$(CAN_INTERFACE)" = vcan0 ]; then \
+	  echo "install -m 0644 systemd/80-vcan0.netdev systemd/80-vcan0.network $(DESTDIR)$(NETWORKDIR)/"; \
+	  install -m 0644 systemd/80-vcan0.netdev systemd/80-vcan0.network $(DESTDIR)$(NETWORKDIR)/; fi
+
+## install-config: example /etc/hexapose/hexapose.toml (bus channel = CAN_INTERFACE,
+## geometry = geometry.toml next to it) and the geometry; never overwrites existing ones
+install-config:
+	@test -f $(EXAMPLE_CONFIG) || { echo "error: example config $(EXAMPLE_CONFIG) not found" >&2; exit 1; }
+	install -d $(DESTDIR)$(SYSCONFDIR)/hexapose $(DESTDIR)$(HEXAPOSE_HOME)
+	install -m 0644 README.md $(DESTDIR)$(HEXAPOSE_HOME)/README.md
+	@if [ -e $(DESTDIR)$(SYSCONFDIR)/hexapose/hexapose.toml ]; then \
+	  echo "keeping existing $(SYSCONFDIR)/hexapose/hexapose.toml"; else \
+	  sed -e 's|^channel = "can0"|channel = "$(CAN_INTERFACE)"|' \
+	      -e 's|^example = "general-6-6"|file = "geometry.toml"|' \
+	      $(EXAMPLE_CONFIG) > $(DESTDIR)$(SYSCONFDIR)/hexapose/hexapose.toml; \
+	  chmod 0644 $(DESTDIR)$(SYSCONFDIR)/hexapose/hexapose.toml; fi
+	@if [ -e $(DESTDIR)$(SYSCONFDIR)/hexapose/geometry.toml ]; then \
+	  echo "keeping existing $(SYSCONFDIR)/hexapose/geometry.toml"; else \
+	  install -m 0644 $(EXAMPLE_GEOMETRY) $(DESTDIR)$(SYSCONFDIR)/hexapose/geometry.toml; fi

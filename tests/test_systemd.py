@@ -1,0 +1,188 @@
+"""The systemd unit as shipped in systemd/, checked by systemd's own tools on the host.
+
+`systemd-analyze verify` on the unit installed by `make install-units` into a
+scratch root (so the Makefile, the drop-in and every Exec path are checked
+too), and `systemd-analyze security --offline=yes` with its exposure score
+asserted <= 2.0 and equal to the one printed in the README.  The boot test
+(systemd as PID 1 in User-Mode Linux, the real daemon) is tests/test_uml_systemd.py.
+
+Without systemd-analyze these tests skip on a developer machine and fail in CI
+(CI=true), where .ci/run installs it.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+UNIT_DIR = "usr/local/lib/systemd/system"  # SYSTEMDUNITDIR with the default PREFIX
+MAX_EXPOSURE = 2.0
+
+
+def _need(tool: str) -> str:
+    path = shutil.which(tool)
+    if path:
+        return path
+    reason = f"{tool} not found (apt-get install systemd)"
+    if os.environ.get("CI") == "true":
+        pytest.fail(f"{reason}: mandatory in CI")
+    pytest.skip(reason)
+
+
+def _make(root: Path, *targets: str, **variables: str) -> None:
+    _need("make")
+    args = ["make", "-s", "-C", str(REPO), *targets, f"DESTDIR={root}"]
+    args += [f"{k}={v}" for k, v in variables.items()]
+    subprocess.run(args, check=True, capture_output=True, text=True)
+
+
+def _scratch_root(tmp_path: Path, **variables: str) -> Path:
+    """A root with the host's system units, the installed hexapose unit and stand-ins
+    for the two programs the unit executes (verify checks that they exist)."""
+    root = tmp_path / "root"
+    (root / "usr/lib/systemd").mkdir(parents=True)
+    host_units = Path("/usr/lib/systemd/system")
+    if not host_units.is_dir():
+        host_units = Path("/lib/systemd/system")
+    shutil.copytree(host_units, root / "usr/lib/systemd/system", symlinks=True)
+    _make(root, "install-units", **variables)
+    home = variables.get("HEXAPOSE_HOME", "/opt/hexapose")
+    for program in (f"{home}/venv/bin/hexapose", "/bin/kill"):
+        target = root / program.lstrip("/")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text("#!/bin/sh\n")
+        target.chmod(0o755)
+    return root
+
+
+def _verify(root: Path) -> subprocess.CompletedProcess[str]:
+    tool = _need("systemd-analyze")
+    return subprocess.run(
+        [tool, "verify", "--man=no", f"--root={root}", "hexapose.service"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
+def _exposure(unit: Path) -> tuple[float, str]:
+    """(overall exposure level 0..10, full report) from the offline security review."""
+    tool = _need("systemd-analyze")
+    proc = subprocess.run(
+        [tool, "security", "--offline=yes", "--no-pager", f"--threshold={int(MAX_EXPOSURE * 10)}", str(unit)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    match = re.search(r"Overall exposure level for hexapose\.service: (\d+\.\d)", proc.stdout)
+    assert match, f"no exposure level in:\n{proc.stdout}\n{proc.stderr}"
+    score = float(match.group(1))
+    # --threshold makes the tool itself fail above the limit: both must agree.
+    assert (proc.returncode == 0) == (score <= MAX_EXPOSURE), (proc.returncode, score, proc.stderr)
+    return score, proc.stdout
+
+
+def test_verify_clean(tmp_path: Path) -> None:
+    """The unit and its drop-in load without a single warning (verify exits 0 even on unknown keys)."""
+    root = _scratch_root(tmp_path)
+    proc = _verify(root)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.strip() == "", proc.stderr
+    dropin = (root / UNIT_DIR / "hexapose.service.d/10-interface.conf").read_text()
+    assert "After=sys-subsystem-net-devices-can0.device" in dropin
+
+
+def test_verify_catches_a_bad_unit(tmp_path: Path) -> None:
+    """Negative control: the same check reports an unknown key and a bad value."""
+    root = _scratch_root(tmp_path)
+    unit = root / UNIT_DIR / "hexapose.service"
+    unit.write_text(unit.read_text().replace("LockPersonality=yes", "LockPersonality=yes\nLockPersonalty=yes\nProtectSystem=bogus"))
+    proc = _verify(root)
+    assert "Unknown key" in proc.stderr and "LockPersonalty" in proc.stderr
+    assert "bogus" in proc.stderr
+
+
+def test_verify_vcan_variant_and_other_home(tmp_path: Path) -> None:
+    """`make install CAN_INTERFACE=vcan0 HEXAPOSE_HOME=...` gives a clean unit waiting for vcan0."""
+    root = _scratch_root(tmp_path, CAN_INTERFACE="vcan0", HEXAPOSE_HOME="/srv/hexapose")
+    proc = _verify(root)
+    assert proc.returncode == 0 and proc.stderr.strip() == "", proc.stderr
+    unit = (root / UNIT_DIR / "hexapose.service").read_text()
+    assert "ExecStart=/srv/hexapose/venv/bin/hexapose run --config /etc/hexapose/hexapose.toml" in unit
+    assert "/opt/hexapose" not in unit
+    dropin = (root / UNIT_DIR / "hexapose.service.d/10-interface.conf").read_text()
+    assert "Wants=sys-subsystem-net-devices-vcan0.device" in dropin
+    assert "can0.device" not in dropin.replace("vcan0.device", "")
+    network = root / "etc/systemd/network"
+    assert sorted(p.name for p in network.iterdir()) == ["80-can0.network", "80-vcan0.netdev", "80-vcan0.network"]
+
+
+def test_exposure_score(tmp_path: Path) -> None:
+    """`systemd-analyze security --offline=yes` rates the shipped unit <= 2.0 and the README says so."""
+    score, report = _exposure(REPO / "systemd/hexapose.service")
+    print(report)
+    assert score <= MAX_EXPOSURE, report
+    # The unit keeps the settings the score rests on (a regression shows up here by name).
+    for line in ("PrivateNetwork=", "RestrictAddressFamilies=~AF_UNIX"):
+        assert line in report
+    assert re.search(r"✓ User=/DynamicUser=\s+Service runs under a transient non-root user identity", report)
+    readme = (REPO / "README.md").read_text()
+    assert f"Overall exposure level for hexapose.service: {score:.1f}" in readme, (
+        f"README's '## Running on a controller' must print the measured score {score:.1f}"
+    )
+
+
+def test_exposure_detects_weakening(tmp_path: Path) -> None:
+    """Negative control: without the identity and sandbox settings the same unit scores far worse."""
+    weak = tmp_path / "hexapose.service"
+    keep = []
+    for line in (REPO / "systemd/hexapose.service").read_text().splitlines():
+        if line.split("=", 1)[0] in {"DynamicUser", "User", "Group", "PrivateUsers", "CapabilityBoundingSet", "SystemCallFilter"}:
+            continue
+        keep.append(line)
+    weak.write_text("\n".join(keep) + "\n")
+    tool = _need("systemd-analyze")
+    proc = subprocess.run([tool, "security", "--offline=yes", "--no-pager", str(weak)], capture_output=True, text=True)
+    match = re.search(r"Overall exposure level for hexapose\.service: (\d+\.\d)", proc.stdout)
+    assert match and float(match.group(1)) > MAX_EXPOSURE, proc.stdout
+
+
+def test_options_left_out_are_explained() -> None:
+    """The hardening options the issue lists are set, and the ones left out say why in a comment."""
+    text = (REPO / "systemd/hexapose.service").read_text()
+    settings = dict(
+        line.split("=", 1) for line in text.splitlines() if line and not line.startswith(("#", "[")) and "=" in line
+    )
+    expected = {
+        "Type": "notify",
+        "Restart": "on-failure",
+        "ExecReload": "/bin/kill -HUP $MAINPID",
+        "NoNewPrivileges": "yes",
+        "ProtectSystem": "strict",
+        "CapabilityBoundingSet": "",
+        "RestrictAddressFamilies": "AF_CAN AF_UNIX AF_NETLINK",
+        "SystemCallArchitectures": "native",
+        "MemoryDenyWriteExecute": "yes",
+        "UMask": "0027",
+        "DynamicUser": "yes",
+    }
+    for key, value in expected.items():
+        assert settings.get(key) == value, key
+    for key in ("WatchdogSec", "StateDirectory", "LogsDirectory", "RuntimeDirectory", "ConfigurationDirectory"):
+        assert settings.get(key), key
+    assert "PrivateNetwork" not in settings
+    assert re.search(r"^# NOT PrivateNetwork=", text, re.M)
+    for absent in ("RestrictFileSystems=", "SocketBindDeny=", "DeviceAllow="):
+        assert absent.rstrip("=") not in settings
+        assert re.search(rf"^# Not {re.escape(absent)}", text, re.M), absent
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(pytest.main([__file__, "-v", "-s"]))
