@@ -1,0 +1,621 @@
+"""The MCAP recorder the daemon loop writes through.
+
+The loop calls :meth:`Recorder.frame_in`, :meth:`~Recorder.frame_out`,
+:meth:`~Recorder.sample_set`, :meth:`~Recorder.solution` and
+:meth:`~Recorder.diagnostics`; each call only appends a tuple to a bounded
+in-memory queue (a ``collections.deque``: no lock, no syscall, never waits).
+A writer thread drains the queue, formats the JSON records and writes them
+with the ``mcap`` package's Writer.
+
+- **Full queue:** the record is dropped and counted per topic; the counts are in
+  :meth:`~Recorder.state` and a ``dropped`` event goes into the log
+  (/hexapose/recorder) at the next chunk boundary.
+- **Crash safety:** a chunk is closed every ``chunk_seconds`` (default 0.25 s)
+  with ``Writer.flush()`` (which finalises the chunk in progress and its message
+  index) and the file is flushed to the kernel (and ``fsync``-ed when
+  ``fsync=True``).  After a SIGKILL everything but the last open chunk is in the
+  file; ``hexapose replay recover`` rewrites it into an indexed file.
+- **Rotation:** by size (``rotate_bytes``), by age (``rotate_seconds``) and on
+  :meth:`~Recorder.rotate` (the daemon calls it on SIGHUP).  Files are named
+  ``hexapose-YYYYmmdd-HHMMSS.mcap`` (UTC; ``-1``, ``-2``... when a name is taken).
+  Each file is self-contained: the DBC, the geometry and the configuration are
+  attached to every file.
+- **Retention:** after each new file, the oldest files of the directory
+  (``hexapose-*.mcap``) are deleted while there are more than ``keep_files``
+  or they total more than ``keep_bytes``.
+- **Errors** (disk full, I/O error, unwritable directory): recording stops, the
+  state becomes ``"error"`` with the message, later records are counted as
+  dropped; nothing is raised into the caller.  :meth:`~Recorder.rotate` tries
+  again with a new file (so freeing space and sending SIGHUP resumes recording).
+"""
+
+from __future__ import annotations
+
+import collections
+import datetime as _dt
+import io
+import json
+import os
+import re
+import socket
+import threading
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+from mcap.writer import CompressionType, Writer
+
+from hexapose.solvers.errors import RecordingError
+
+from . import format as fmt
+
+_RX, _TX, _SAMPLE, _SOLUTION, _DIAG = range(5)
+_KIND_TOPIC = (fmt.TOPIC_RX, fmt.TOPIC_TX, fmt.TOPIC_SAMPLE_SET, fmt.TOPIC_SOLUTION, fmt.TOPIC_DIAGNOSTICS)
+
+_NAME_RE = re.compile(r"^(?P<prefix>.+)-(?P<stamp>\d{8}-\d{6})(?:-(?P<n>\d+))?\.mcap$")
+
+
+def hexapose_version() -> str:
+    """The installed hexapose version ("unknown" when not installed)."""
+    try:
+        from importlib.metadata import version
+
+        return version("hexapose")
+    except Exception:  # pragma: no cover - not installed
+        return "unknown"
+
+
+def default_directory() -> Path | None:
+    """``$LOGS_DIRECTORY`` (systemd's LogsDirectory=; the first entry if several), else None."""
+    value = os.environ.get("LOGS_DIRECTORY", "")
+    first = value.split(":")[0].strip()
+    return Path(first) if first else None
+
+
+def shipped_dbc(fd: bool = False) -> bytes | None:
+    """The DBC shipped in hexapose.dbc (hexapose_fd.dbc when `fd`), or None if absent."""
+    try:
+        from importlib.resources import files
+
+        res = files("hexapose.dbc").joinpath("hexapose_fd.dbc" if fd else "hexapose.dbc")
+        return res.read_bytes() if res.is_file() else None
+    except Exception:
+        return None
+
+
+def _read_source(value: str | os.PathLike[str] | bytes | None, what: str) -> bytes | None:
+    """File content of a path, or the text itself (a str holding a newline is text, not a path)."""
+    if value is None:
+        return None
+    if isinstance(value, bytes):
+        return value
+    if isinstance(value, str) and "\n" in value:
+        return value.encode()
+    try:
+        return Path(value).read_bytes()
+    except OSError as exc:
+        raise RecordingError(f"recording: cannot read the {what} to attach ({value}): {exc.strerror or exc}") from exc
+
+
+def log_files(directory: str | os.PathLike[str], prefix: str = "hexapose") -> list[Path]:
+    """The recorder's files in `directory`, oldest first (by the time in their names)."""
+    out: list[tuple[str, int, Path]] = []
+    try:
+        entries = list(Path(directory).iterdir())
+    except OSError:
+        return []
+    for p in entries:
+        m = _NAME_RE.match(p.name)
+        if m and m.group("prefix") == prefix and p.is_file():
+            out.append((m.group("stamp"), int(m.group("n") or 0), p))
+    out.sort()
+    return [p for _, _, p in out]
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
+    out: dict[str, str] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v if isinstance(v, str) else json.dumps(v, default=str)
+    return out
+
+
+class Recorder:
+    """Non-blocking MCAP recorder (writer thread behind a bounded queue).
+
+    directory: where the files go (created if missing); default
+        ``$LOGS_DIRECTORY``.
+    dbc, geometry: path (or text) of the DBC and of the geometry TOML to attach;
+        the DBC defaults to the one shipped with hexapose (``fd`` picks the FD one).
+    config: the effective configuration (a JSON-able mapping), attached as
+        ``config.json`` and repeated, flattened, in the ``config`` metadata.
+    metadata: extra key/values for the ``hexapose`` metadata record
+        (e.g. ``method``, ``geometry_name``, ``rate_hz``).
+    rotate_bytes, rotate_seconds: start a new file past this size (bytes) / age (s);
+        None disables.
+    keep_bytes, keep_files: retention limit over the directory's files; None = keep all.
+    queue_size: records the queue holds before dropping.
+    chunk_seconds: the longest a record waits in memory before it is in the file
+        (one chunk per interval).  Must be <= 0.5 for the 1 s crash guarantee.
+    fsync: fsync the file after each chunk (power-loss safety; SIGKILL safety
+        only needs the flush).
+    compression: "zstd", "lz4" or "none" (chunk compression).
+    fd: CAN FD payloads (up to 64 bytes) are expected; sets the frame record size.
+    bus_channel: the bus channel name (e.g. "vcan0"), kept in the frame channels' metadata.
+    prefix: file name prefix.
+    """
+
+    def __init__(
+        self,
+        directory: str | os.PathLike[str] | None = None,
+        *,
+        dbc: str | os.PathLike[str] | bytes | None = None,
+        geometry: str | os.PathLike[str] | bytes | None = None,
+        config: Mapping[str, Any] | None = None,
+        metadata: Mapping[str, Any] | None = None,
+        rotate_bytes: int | None = 256 * 2**20,
+        rotate_seconds: float | None = 3600.0,
+        keep_bytes: int | None = None,
+        keep_files: int | None = None,
+        queue_size: int = 200_000,
+        chunk_seconds: float = 0.25,
+        fsync: bool = True,
+        compression: str = "zstd",
+        fd: bool = False,
+        bus_channel: str | None = None,
+        prefix: str = "hexapose",
+    ) -> None:
+        if directory is None:
+            directory = default_directory()
+            if directory is None:
+                raise RecordingError("recording: no directory given and $LOGS_DIRECTORY is not set")
+        self.directory = Path(directory)
+        if not 0.01 <= chunk_seconds <= 0.5:
+            raise RecordingError(f"recording: chunk_seconds must be in [0.01, 0.5] s, got {chunk_seconds!r}")
+        if queue_size < 1:
+            raise RecordingError(f"recording: queue_size must be >= 1, got {queue_size!r}")
+        for name, val in (("rotate_bytes", rotate_bytes), ("keep_bytes", keep_bytes), ("keep_files", keep_files)):
+            if val is not None and (not isinstance(val, int) or val < 1):
+                raise RecordingError(f"recording: {name} must be a positive integer or None, got {val!r}")
+        if rotate_seconds is not None and not rotate_seconds > 0:
+            raise RecordingError(f"recording: rotate_seconds must be > 0 or None, got {rotate_seconds!r}")
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}.get(compression)
+        if comp is None:
+            raise RecordingError(f"recording: compression must be zstd, lz4 or none, got {compression!r}")
+        if not re.fullmatch(r"[A-Za-z0-9_.]+", prefix):
+            raise RecordingError(f"recording: prefix must be letters, digits, '_' or '.', got {prefix!r}")
+        self._compression = comp
+        try:
+            Writer(io.BytesIO(), compression=comp)  # fails now if the codec is missing
+        except Exception as exc:
+            raise RecordingError(f"recording: compression {compression!r} unavailable: {exc}") from exc
+        self.rotate_bytes = rotate_bytes
+        self.rotate_seconds = rotate_seconds
+        self.keep_bytes = keep_bytes
+        self.keep_files = keep_files
+        self.queue_size = int(queue_size)
+        self.chunk_seconds = float(chunk_seconds)
+        self.fsync = bool(fsync)
+        self.prefix = prefix
+        self.fd = bool(fd)
+        self.bus_channel = bus_channel
+        self.version = hexapose_version()
+        self._record_size = fmt.frame_record_size(64 if fd else 8)
+        dbc_bytes = _read_source(dbc, "DBC") if dbc is not None else shipped_dbc(fd)
+        self._attachments: list[tuple[str, str, bytes]] = []
+        if dbc_bytes is not None:
+            self._attachments.append((fmt.ATTACH_DBC, "text/x-dbc", dbc_bytes))
+        geo = _read_source(geometry, "geometry")
+        if geo is not None:
+            self._attachments.append((fmt.ATTACH_GEOMETRY, "application/toml", geo))
+        self._config = dict(config or {})
+        if config is not None:
+            self._attachments.append((fmt.ATTACH_CONFIG, "application/json", json.dumps(self._config, indent=2, default=str).encode()))
+        self._metadata = {str(k): (v if isinstance(v, str) else json.dumps(v, default=str)) for k, v in (metadata or {}).items()}
+
+        self._q: collections.deque[tuple[Any, ...]] = collections.deque()
+        self._accepting = False
+        self._drop_lock = threading.Lock()
+        self._dropped = [0, 0, 0, 0, 0]
+        self._dropped_noticed = 0
+        self._written = 0
+        self._written_by = [0, 0, 0, 0, 0, 0, 0]  # rx tx sample solution diag tf events
+        self._state = "idle"
+        self._error: str | None = None
+        self._file: Path | None = None
+        self._files: list[str] = []
+        self._stream: Any = None
+        self._writer: Writer | None = None
+        self._ch: dict[str, int] = {}
+        self._file_index = 0
+        self._last_name = ("", -1)
+        self._opened_mono = 0.0
+        self._next_chunk = 0.0
+        self._rotate_req = False
+        self._stopping = False
+        self._thread: threading.Thread | None = None
+        self._poll = min(0.02, self.chunk_seconds / 5)
+
+    # ------------------------------------------------------------------ caller side (the loop)
+
+    def frame_in(self, msg: Any) -> None:
+        """Record a received ``can.Message`` (its ``timestamp`` is the kernel receive time, s).
+
+        Never blocks; the message must not be mutated afterwards."""
+        if self._accepting and len(self._q) < self.queue_size:
+            self._q.append((_RX, msg))
+        else:
+            self._drop(_RX)
+
+    def frame_out(self, msg: Any, t_ns: int | None = None) -> None:
+        """Record a sent ``can.Message``; `t_ns` = send time (wall-clock ns, default now)."""
+        if self._accepting and len(self._q) < self.queue_size:
+            self._q.append((_TX, msg, time.time_ns() if t_ns is None else t_ns))
+        else:
+            self._drop(_TX)
+
+    def sample_set(self, t_ns: int, sample: int, values: Mapping[str, float]) -> None:
+        """Record the coherent sample set handed to a solve (t_ns: wall-clock ns; values in m / rad)."""
+        if self._accepting and len(self._q) < self.queue_size:
+            self._q.append((_SAMPLE, t_ns, sample, values))
+        else:
+            self._drop(_SAMPLE)
+
+    def solution(self, t_ns: int, record: Mapping[str, Any]) -> None:
+        """Record one tick's decision (see :func:`hexapose.replay.format.solution_record`).
+
+        When ``record["pose"]`` is set and ``record["valid"]`` is not False, the
+        pose also goes to /hexapose/platform_tf as a foxglove.FrameTransform."""
+        if self._accepting and len(self._q) < self.queue_size:
+            self._q.append((_SOLUTION, t_ns, record))
+        else:
+            self._drop(_SOLUTION)
+
+    def diagnostics(self, t_ns: int, record: Mapping[str, Any]) -> None:
+        """Record the daemon's diagnostics (about once a second); the recorder's state is added."""
+        if self._accepting and len(self._q) < self.queue_size:
+            self._q.append((_DIAG, t_ns, record))
+        else:
+            self._drop(_DIAG)
+
+    def _drop(self, kind: int) -> None:
+        with self._drop_lock:
+            self._dropped[kind] += 1
+
+    # ------------------------------------------------------------------ control
+
+    def start(self) -> "Recorder":
+        """Open the first file and start the writer thread.  Never raises: a failure
+        (e.g. an unwritable directory) shows as state "error"."""
+        if self._thread is not None:
+            return self
+        self._open_file()
+        self._thread = threading.Thread(target=self._run, name="hexapose-recorder", daemon=True)
+        self._thread.start()
+        return self
+
+    def rotate(self) -> None:
+        """Start a new file (at the writer's next turn, within ~20 ms).  Safe from a signal handler."""
+        self._rotate_req = True
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Write what is queued, finish the file (summary and index) and stop.  Never raises."""
+        self._accepting = False
+        self._stopping = True
+        t = self._thread
+        if t is not None:
+            t.join(timeout)
+            if t.is_alive():
+                self._error = self._error or f"writer thread did not stop within {timeout} s"
+                self._state = "error"
+                return
+        else:
+            self._finish_file()
+        if self._state != "error":
+            self._state = "closed"
+
+    def __enter__(self) -> "Recorder":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def state(self) -> dict[str, Any]:
+        """{"state": idle|recording|error|closed, "file", "files", "written", "dropped",
+        "dropped_by_topic", "queued", "error"}."""
+        dropped = list(self._dropped)
+        return {
+            "state": self._state,
+            "file": str(self._file) if self._file else None,
+            "files": len(self._files),
+            "written": self._written,
+            "dropped": sum(dropped),
+            "dropped_by_topic": {t: n for t, n in zip(_KIND_TOPIC, dropped) if n},
+            "queued": len(self._q),
+            "error": self._error,
+        }
+
+    @property
+    def files(self) -> list[str]:
+        """Every file this recorder has opened, in order."""
+        return list(self._files)
+
+    # ------------------------------------------------------------------ writer thread
+
+    def _run(self) -> None:
+        try:
+            while True:
+                stopping = self._stopping
+                self._drain()
+                if self._writer is not None:
+                    now = time.monotonic()
+                    if now >= self._next_chunk:
+                        self._guard(self._end_chunk)
+                    if self._writer is not None and (
+                        self._rotate_req
+                        or (self.rotate_seconds is not None and now - self._opened_mono >= self.rotate_seconds)
+                        or (self.rotate_bytes is not None and self._stream.tell() >= self.rotate_bytes)
+                    ):
+                        self._rotate_req = False
+                        self._guard(self._roll)
+                elif self._rotate_req and not stopping:
+                    self._rotate_req = False
+                    self._open_file()  # retry after an error
+                if stopping and not self._q:
+                    break
+                time.sleep(self._poll)
+        except BaseException as exc:  # noqa: BLE001 - the recorder must never take the daemon down
+            self._fail(exc)
+        finally:
+            self._finish_file()
+
+    def _guard(self, fn: Any) -> None:
+        try:
+            fn()
+        except Exception as exc:  # noqa: BLE001 - any write failure stops recording, never the caller
+            self._fail(exc)
+
+    def _fail(self, exc: BaseException) -> None:
+        if isinstance(exc, OSError):
+            msg = f"{exc.strerror or exc} (errno {exc.errno})" if exc.errno else str(exc)
+        else:
+            msg = f"{type(exc).__name__}: {exc}"
+        self._error = f"recording stopped writing {self._file}: {msg}"
+        self._state = "error"
+        self._accepting = False
+        w, s = self._writer, self._stream
+        self._writer = None
+        self._stream = None
+        if s is not None:
+            try:
+                s.close()
+            except Exception:
+                pass
+        del w
+
+    def _drain(self) -> None:
+        q = self._q
+        if not q:
+            return
+        w = self._writer
+        if w is None:  # error state: discard (already counted as drops from now on)
+            counts = [0, 0, 0, 0, 0]
+            while q:
+                counts[q.popleft()[0]] += 1
+            with self._drop_lock:
+                for k, c in enumerate(counts):
+                    self._dropped[k] += c
+            return
+        try:
+            self._write_items(q, w)
+        except Exception as exc:  # noqa: BLE001
+            self._fail(exc)
+
+    def _write_items(self, q: collections.deque[tuple[Any, ...]], w: Writer) -> None:
+        pop = q.popleft
+        add = w.add_message
+        ch = self._ch
+        rx, tx, ss, so, tf, dg = ch[fmt.TOPIC_RX], ch[fmt.TOPIC_TX], ch[fmt.TOPIC_SAMPLE_SET], ch[fmt.TOPIC_SOLUTION], ch[fmt.TOPIC_TF], ch[fmt.TOPIC_DIAGNOSTICS]
+        rs = self._record_size
+        enc = fmt.encode_message
+        by = self._written_by
+        n = 0
+        sleep = time.sleep
+        while q:
+            item = pop()
+            kind = item[0]
+            if kind == _RX:
+                msg = item[1]
+                ts = msg.timestamp
+                t = int(ts * 1e9 + 0.5) if ts else time.time_ns()
+                add(rx, t, enc(msg, t, rs), t)
+            elif kind == _TX:
+                msg = item[1]
+                t = item[2]
+                add(tx, t, enc(msg, t, rs), t)
+            elif kind == _SAMPLE:
+                t = item[1]
+                sec, nsec = divmod(t, 1_000_000_000)
+                add(ss, t, fmt.dumps({"timestamp": {"sec": sec, "nsec": nsec}, "sample": item[2], "values": item[3]}), t)
+            elif kind == _SOLUTION:
+                t = item[1]
+                rec = item[2]
+                if "timestamp" not in rec:
+                    rec = {"timestamp": fmt.stamp(t), **rec}
+                add(so, t, fmt.dumps(rec), t)
+                pose = rec.get("pose")
+                if pose and rec.get("valid", True) is not False:
+                    add(tf, t, fmt.encode_tf(t, pose["position"], pose["quaternion"]), t)
+                    by[5] += 1
+                    n += 1
+            else:
+                t = item[1]
+                rec = dict(item[2])
+                rec.setdefault("timestamp", fmt.stamp(t))
+                rec.setdefault("recorder", self.state())
+                add(dg, t, fmt.dumps(rec), t)
+            by[kind] += 1
+            n += 1
+            if not n & 127:
+                self._written += n
+                n = 0
+                sleep(0)  # let the loop thread have the GIL
+        self._written += n
+
+    def _event(self, event: str, **fields: Any) -> None:
+        assert self._writer is not None
+        t = time.time_ns()
+        rec = {"timestamp": fmt.stamp(t), "event": event, **fields}
+        self._writer.add_message(self._ch[fmt.TOPIC_RECORDER], t, fmt.dumps(rec), t)
+        self._written_by[6] += 1
+        self._written += 1
+
+    def _notice_drops(self) -> None:
+        dropped = list(self._dropped)
+        total = sum(dropped)
+        if total > self._dropped_noticed and self._writer is not None:
+            self._event(
+                "dropped",
+                dropped=total - self._dropped_noticed,
+                dropped_total=total,
+                dropped_by_topic={t: n for t, n in zip(_KIND_TOPIC, dropped) if n},
+                message="recorder queue full: records dropped",
+            )
+            self._dropped_noticed = total
+
+    def _end_chunk(self) -> None:
+        """Close the chunk in progress and push the file to the kernel (and disk)."""
+        assert self._writer is not None
+        self._notice_drops()
+        self._writer.flush()
+        if self.fsync:
+            os.fsync(self._stream.fileno())
+        self._next_chunk = time.monotonic() + self.chunk_seconds
+
+    def _roll(self) -> None:
+        old = str(self._file) if self._file else None
+        if self._writer is not None:
+            self._event("rotate", file_index=self._file_index, message="rotating to a new file")
+        self._finish_file()
+        self._open_file(previous=old)
+
+    def _new_path(self) -> Path:
+        """A fresh name; within one second the suffix only grows, so names sort in time order
+        even after retention deleted an earlier file of the same second."""
+        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+        n = self._last_name[1] + 1 if self._last_name[0] == stamp else 0
+        while True:
+            path = self.directory / (f"{self.prefix}-{stamp}.mcap" if n == 0 else f"{self.prefix}-{stamp}-{n}.mcap")
+            if not path.exists():
+                self._last_name = (stamp, n)
+                return path
+            n += 1
+
+    def _open_file(self, previous: str | None = None) -> None:
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            path = self._new_path()
+            stream = open(path, "xb")
+        except OSError as exc:
+            self._file = None
+            self._fail(exc)
+            self._error = f"recording cannot create a file in {self.directory}: {exc.strerror or exc}"
+            return
+        self._file = path
+        self._stream = stream
+        self._files.append(str(path))
+        self._file_index += 1
+        try:
+            self._start_writer(previous)
+        except Exception as exc:  # noqa: BLE001
+            self._fail(exc)
+            return
+        self._error = None
+        self._state = "recording"
+        self._accepting = True
+        self._guard(self._apply_retention)
+
+    def _start_writer(self, previous: str | None) -> None:
+        from mcap.writer import LIBRARY_IDENTIFIER
+
+        w = Writer(self._stream, chunk_size=8 * 2**20, compression=self._compression)
+        w.start(profile=fmt.PROFILE, library=f"hexapose {self.version}; {LIBRARY_IDENTIFIER}")
+        t = time.time_ns()
+        meta = {
+            "version": self.version,
+            "started_ns": str(t),
+            "hostname": socket.gethostname(),
+            "file_index": str(self._file_index),
+            "previous_file": previous or "",
+            "fd": json.dumps(self.fd),
+            "bus_channel": self.bus_channel or "",
+        }
+        meta.update(self._metadata)
+        w.add_metadata(fmt.METADATA_NAME, meta)
+        if self._config:
+            w.add_metadata("config", _flatten(self._config))
+        for name, media, data in self._attachments:
+            w.add_attachment(create_time=t, log_time=t, name=name, media_type=media, data=data)
+        self._ch = {}
+        schema_ids: dict[str, int] = {}
+        frame_meta = {fmt.LAYOUT_KEY: fmt.LAYOUT, "record_size": str(self._record_size), "bus_channel": self.bus_channel or ""}
+        for topic, schema in fmt.TOPICS.items():
+            name = schema["title"]
+            if name not in schema_ids:
+                schema_ids[name] = w.register_schema(name=name, encoding="jsonschema", data=fmt.schema_bytes(schema))
+            meta_c = frame_meta if topic in (fmt.TOPIC_RX, fmt.TOPIC_TX) else {}
+            self._ch[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=schema_ids[name], metadata=meta_c)
+        self._writer = w
+        self._opened_mono = time.monotonic()
+        self._event("start", file_index=self._file_index, previous_file=previous, message=f"hexapose {self.version} recording")
+        self._end_chunk()
+
+    def _finish_file(self) -> None:
+        w, s = self._writer, self._stream
+        if w is None or s is None:
+            return
+        try:
+            self._drain()
+            if self._writer is None:  # the drain failed
+                return
+            self._notice_drops()
+            self._event("stop", file_index=self._file_index, message="file finished")
+            w.finish()
+            s.flush()
+            if self.fsync:
+                os.fsync(s.fileno())
+            s.close()
+        except Exception as exc:  # noqa: BLE001
+            self._fail(exc)
+        finally:
+            self._writer = None
+            self._stream = None
+
+    def _apply_retention(self) -> None:
+        if self.keep_files is None and self.keep_bytes is None:
+            return
+        files = log_files(self.directory, self.prefix)
+        current = self._file
+        sizes = {}
+        for p in files:
+            try:
+                sizes[p] = p.stat().st_size
+            except OSError:
+                sizes[p] = 0
+        total = sum(sizes.values())
+        count = len(files)
+        for p in files:
+            if p == current:
+                continue
+            if (self.keep_files is not None and count > self.keep_files) or (self.keep_bytes is not None and total > self.keep_bytes):
+                try:
+                    p.unlink()
+                except OSError:
+                    pass  # already gone or not ours to delete: keep recording
+                count -= 1
+                total -= sizes[p]
+            else:
+                break

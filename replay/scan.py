@@ -1,0 +1,342 @@
+"""A tolerant, fast scanner of MCAP files, finished or cut off.
+
+It walks the top-level records of the data section once, without parsing the
+messages inside the chunks one by one: a chunk is checked (decompressed, CRC
+compared) and its messages are known from the message-index records that the
+writer puts after it (``(log_time, offset)`` pairs, parsed with numpy).  A
+file that ends in the middle of a record (SIGKILL, power loss, disk full)
+simply ends there: everything before the last complete chunk is kept.
+
+Used by ``replay info`` (counts, rates, gaps), ``replay recover`` (copies the
+good chunks byte for byte and writes a fresh summary) and the replay readers
+(they decompress a chunk once and slice the messages they need out of it).
+"""
+
+from __future__ import annotations
+
+import io
+import mmap
+import os
+import struct
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Attachment, Channel, Header, Metadata, Schema
+
+from hexapose.solvers.errors import HexaposeError
+
+MAGIC = b"\x89MCAP0\r\n"
+_OPLEN = struct.Struct("<BQ")
+_CHUNK_HEAD = struct.Struct("<QQQI")  # start, end, uncompressed size, uncompressed crc
+_MSG_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+try:
+    import zstandard as _zstd
+except ImportError:  # pragma: no cover
+    _zstd = None  # type: ignore[assignment]
+try:
+    import lz4.frame as _lz4
+except ImportError:  # pragma: no cover
+    _lz4 = None  # type: ignore[assignment]
+
+
+class LogError(HexaposeError):
+    """A file is not an MCAP log hexapose can read."""
+
+
+@dataclass
+class ChunkInfo:
+    """One complete chunk of the data section.
+
+    start, end: byte range of the Chunk record in the file (opcode included).
+    data_start, data_len: range of the (compressed) records inside it.
+    index: channel id -> (n, 2) uint64 array of (log_time ns, offset in the
+        uncompressed chunk) pairs, one per message.
+    index_range: byte range of the message-index records that followed the
+        chunk in the file, or None when they were missing or cut off (the index
+        was then rebuilt by reading the chunk).
+    """
+
+    start: int
+    end: int
+    message_start_time: int
+    message_end_time: int
+    uncompressed_size: int
+    uncompressed_crc: int
+    compression: str
+    data_start: int
+    data_len: int
+    index: dict[int, np.ndarray] = field(default_factory=dict)
+    index_range: tuple[int, int] | None = None
+
+    @property
+    def messages(self) -> int:
+        return sum(len(v) for v in self.index.values())
+
+
+@dataclass
+class Scan:
+    """What a file holds.  `items` keeps the order of the top-level records kept
+    (("chunk", ChunkInfo) or ("attachment"/"metadata"/"schema"/"channel", (start, end, record)))."""
+
+    path: Path
+    size: int
+    header: Header | None = None
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    chunks: list[ChunkInfo] = field(default_factory=list)
+    attachments: list[Attachment] = field(default_factory=list)
+    metadata: list[Metadata] = field(default_factory=list)
+    items: list[tuple[str, Any]] = field(default_factory=list)
+    finished: bool = False  # a footer was found
+    end_of_data: int = 0  # bytes of the file that were usable
+    problem: str = ""  # why the scan stopped early ("" when the file is whole)
+    bad_chunks: int = 0
+    loose_messages: int = 0  # messages outside chunks (not supported; counted)
+    _buf: Any = field(default=None, repr=False)
+
+    @property
+    def messages(self) -> int:
+        return sum(c.messages for c in self.chunks)
+
+    def channel_counts(self) -> dict[int, int]:
+        out: dict[int, int] = {}
+        for c in self.chunks:
+            for ch, arr in c.index.items():
+                out[ch] = out.get(ch, 0) + len(arr)
+        return out
+
+    def topic_channel(self, topic: str) -> int | None:
+        for cid, ch in self.channels.items():
+            if ch.topic == topic:
+                return cid
+        return None
+
+    def times(self, channel_id: int) -> np.ndarray:
+        """Every log_time (ns, int64) of a channel, in file order."""
+        parts = [c.index[channel_id][:, 0] for c in self.chunks if channel_id in c.index]
+        return np.concatenate(parts).astype(np.int64) if parts else np.zeros(0, np.int64)
+
+    def raw(self, start: int, end: int) -> memoryview:
+        return memoryview(self._buf)[start:end]
+
+    def chunk_data(self, chunk: ChunkInfo) -> bytes:
+        """The uncompressed records of a chunk."""
+        return _decompress(chunk.compression, self._buf[chunk.data_start : chunk.data_start + chunk.data_len], chunk.uncompressed_size)
+
+    def close(self) -> None:
+        buf, self._buf = self._buf, None
+        if isinstance(buf, mmap.mmap):
+            buf.close()
+
+    def __enter__(self) -> "Scan":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _decompress(compression: str, data: Any, size: int) -> bytes:
+    if compression == "":
+        return bytes(data)
+    if compression == "zstd":
+        if _zstd is None:
+            raise LogError("zstd-compressed chunk but the zstandard package is missing")
+        return _zstd.ZstdDecompressor().decompress(data, max_output_size=size)
+    if compression == "lz4":
+        if _lz4 is None:
+            raise LogError("lz4-compressed chunk but the lz4 package is missing")
+        return _lz4.decompress(bytes(data))
+    raise LogError(f"unknown chunk compression {compression!r}")
+
+
+def _stream(buf: Any, start: int, end: int) -> ReadDataStream:
+    return ReadDataStream(io.BytesIO(buf[start:end]))
+
+
+def parse_chunk_records(data: bytes, full: bool) -> tuple[dict[int, list[tuple[int, int]]], list[Schema], list[Channel]]:
+    """Walk the records of an uncompressed chunk.
+
+    full=False stops at the first message (schemas and channels come first in
+    hexapose's files); full=True reads every record and builds the message index.
+    """
+    index: dict[int, list[tuple[int, int]]] = {}
+    schemas: list[Schema] = []
+    channels: list[Channel] = []
+    pos, n = 0, len(data)
+    unpack_oplen = _OPLEN.unpack_from
+    unpack_msg = _MSG_HEAD.unpack_from
+    while pos + 9 <= n:
+        op, length = unpack_oplen(data, pos)
+        body = pos + 9
+        if body + length > n:
+            break
+        if op == Opcode.MESSAGE:
+            if not full:
+                break
+            cid, _seq, log_time, _pub = unpack_msg(data, body)
+            index.setdefault(cid, []).append((log_time, pos))
+        elif op == Opcode.SCHEMA:
+            schemas.append(Schema.read(_stream(data, body, body + length)))
+        elif op == Opcode.CHANNEL:
+            channels.append(Channel.read(_stream(data, body, body + length)))
+        pos = body + length
+    return index, schemas, channels
+
+
+def _parse_message_index(buf: Any, body: int, length: int) -> tuple[int, np.ndarray]:
+    (cid,) = struct.unpack_from("<H", buf, body)
+    (nbytes,) = struct.unpack_from("<I", buf, body + 2)
+    if 6 + nbytes > length or nbytes % 16:
+        raise LogError("malformed message index")
+    arr = np.frombuffer(buf, dtype="<u8", count=nbytes // 8, offset=body + 6).reshape(-1, 2)
+    return cid, arr.copy()
+
+
+def scan(path: str | os.PathLike[str], *, verify: bool = True) -> Scan:
+    """Scan a (possibly truncated) MCAP file.  Raises LogError when it is not MCAP at all.
+
+    verify: decompress every chunk and compare its CRC (a chunk that fails is
+    dropped and counted in ``bad_chunks``).
+    """
+    p = Path(path)
+    try:
+        f = open(p, "rb")
+    except OSError as exc:
+        raise LogError(f"{p}: cannot open: {exc.strerror or exc}") from exc
+    with f:
+        size = os.fstat(f.fileno()).st_size
+        if size < len(MAGIC):
+            raise LogError(f"{p}: not an MCAP file (only {size} bytes)")
+        buf: Any = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    if buf[:8] != MAGIC:
+        buf.close()
+        raise LogError(f"{p}: not an MCAP file (bad magic)")
+    s = Scan(path=p, size=size, _buf=buf)
+    pos = 8
+    pending: ChunkInfo | None = None  # chunk whose message indexes are being read
+    pending_index: dict[int, np.ndarray] = {}
+    pending_start = 0
+    in_summary = False
+
+    def settle(complete: bool) -> None:
+        nonlocal pending, pending_index
+        if pending is None:
+            return
+        ch = pending
+        if complete and pending_index:
+            ch.index = pending_index
+            ch.index_range = (pending_start, pos)
+        else:  # index missing or cut off: read the chunk itself
+            idx, _, _ = parse_chunk_records(s.chunk_data(ch), full=True)
+            ch.index = {k: np.array(v, dtype=np.uint64).reshape(-1, 2) for k, v in idx.items()}
+            ch.index_range = None
+        s.chunks.append(ch)
+        s.items.append(("chunk", ch))
+        pending, pending_index = None, {}
+
+    while True:
+        if pos + 9 > size:
+            if pos < size:
+                s.problem = f"file ends inside a record header at byte {pos}"
+            elif not s.finished:
+                s.problem = s.problem or "file ends without a footer (not closed)"
+            break
+        op, length = _OPLEN.unpack_from(buf, pos)
+        body = pos + 9
+        end = body + length
+        if end > size:
+            s.problem = f"file ends inside a record (opcode {op}, {length} bytes) at byte {pos}"
+            break
+        if op == Opcode.MESSAGE_INDEX and pending is not None:
+            try:
+                cid, arr = _parse_message_index(buf, body, length)
+                pending_index[cid] = arr
+            except LogError:
+                pending_index = {}
+            pos = end
+            continue
+        settle(True)
+        if op == Opcode.HEADER:
+            s.header = Header.read(_stream(buf, body, end))
+        elif op == Opcode.FOOTER:
+            s.finished = True
+            s.end_of_data = s.end_of_data or pos
+            break
+        elif op == Opcode.DATA_END:
+            s.end_of_data = pos
+            in_summary = True
+        elif in_summary:
+            pass  # the summary is rebuilt from the data section
+        elif op == Opcode.CHUNK:
+            start_t, end_t, usize, ucrc = _CHUNK_HEAD.unpack_from(buf, body)
+            (clen,) = struct.unpack_from("<I", buf, body + 28)
+            compression = bytes(buf[body + 32 : body + 32 + clen]).decode()
+            (dlen,) = struct.unpack_from("<Q", buf, body + 32 + clen)
+            dstart = body + 40 + clen
+            ch = ChunkInfo(pos, end, start_t, end_t, usize, ucrc, compression, dstart, dlen)
+            try:
+                data = s.chunk_data(ch) if (verify or not s.channels) else b""
+                if verify and ucrc and zlib.crc32(data) != ucrc:
+                    raise LogError("chunk CRC mismatch")
+                _, schemas, channels = parse_chunk_records(data, full=False)
+                for sc in schemas:
+                    s.schemas[sc.id] = sc
+                for c in channels:
+                    s.channels[c.id] = c
+                pending, pending_index, pending_start = ch, {}, end
+            except Exception:  # noqa: BLE001 - a damaged chunk is skipped, the rest kept
+                s.bad_chunks += 1
+        elif op == Opcode.SCHEMA:
+            sc = Schema.read(_stream(buf, body, end))
+            s.schemas[sc.id] = sc
+            s.items.append(("schema", (pos, end, sc)))
+        elif op == Opcode.CHANNEL:
+            c = Channel.read(_stream(buf, body, end))
+            s.channels[c.id] = c
+            s.items.append(("channel", (pos, end, c)))
+        elif op == Opcode.ATTACHMENT:
+            try:
+                a = Attachment.read(_stream(buf, body, end))
+                s.attachments.append(a)
+                s.items.append(("attachment", (pos, end, a)))
+            except Exception:  # noqa: BLE001
+                pass
+        elif op == Opcode.METADATA:
+            m = Metadata.read(_stream(buf, body, end))
+            s.metadata.append(m)
+            s.items.append(("metadata", (pos, end, m)))
+        elif op == Opcode.MESSAGE:
+            s.loose_messages += 1
+        pos = end
+        s.end_of_data = pos if not in_summary else s.end_of_data
+    settle(False if pos + 9 > size or s.problem else True)
+    # channels registered in the middle of a chunk (not hexapose's writer): find them
+    missing = {cid for c in s.chunks for cid in c.index} - set(s.channels)
+    if missing:
+        for c in s.chunks:
+            _, schemas, channels = parse_chunk_records(s.chunk_data(c), full=True)
+            for sc in schemas:
+                s.schemas[sc.id] = sc
+            for chn in channels:
+                s.channels[chn.id] = chn
+    return s
+
+
+def iter_chunk_messages(s: Scan, channel_ids: set[int] | None = None) -> Iterator[tuple[int, int, bytes]]:
+    """(channel id, log_time ns, data) of every message, chunk by chunk (file order
+    within a chunk is by channel then time, not global time order)."""
+    for c in s.chunks:
+        wanted = [k for k in c.index if channel_ids is None or k in channel_ids]
+        if not wanted:
+            continue
+        data = s.chunk_data(c)
+        for cid in wanted:
+            for t, off in c.index[cid].tolist():
+                (length,) = struct.unpack_from("<Q", data, off + 1)
+                yield cid, int(t), data[off + 31 : off + 9 + length]
