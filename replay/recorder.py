@@ -232,6 +232,7 @@ class Recorder:
         self._ch: dict[str, int] = {}
         self._file_index = 0
         self._last_name = ("", -1)
+        self._file_messages = 0
         self._opened_mono = 0.0
         self._next_chunk = 0.0
         self._rotate_req = False
@@ -357,7 +358,7 @@ class Recorder:
                     if self._writer is not None and (
                         self._rotate_req
                         or (self.rotate_seconds is not None and now - self._opened_mono >= self.rotate_seconds)
-                        or (self.rotate_bytes is not None and self._stream.tell() >= self.rotate_bytes)
+                        or (self.rotate_bytes is not None and self._file_messages and self._stream.tell() >= self.rotate_bytes)
                     ):
                         self._rotate_req = False
                         self._guard(self._roll)
@@ -461,9 +462,11 @@ class Recorder:
             n += 1
             if not n & 127:
                 self._written += n
+                self._file_messages += n
                 n = 0
                 sleep(0)  # let the loop thread have the GIL
         self._written += n
+        self._file_messages += n
 
     def _event(self, event: str, **fields: Any) -> None:
         assert self._writer is not None
@@ -570,6 +573,7 @@ class Recorder:
             self._ch[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=schema_ids[name], metadata=meta_c)
         self._writer = w
         self._opened_mono = time.monotonic()
+        self._file_messages = 0  # data records in this file (size rotation waits for one)
         self._event("start", file_index=self._file_index, previous_file=previous, message=f"hexapose {self.version} recording")
         self._end_chunk()
 

@@ -167,7 +167,7 @@ def test_full_queue_drops_counts_and_logs(tmp_path: Path) -> None:
 
 
 def test_rotate_by_size_and_on_request_with_retention(tmp_path: Path) -> None:
-    rec = Recorder(tmp_path, rotate_bytes=20_000, keep_files=3, fsync=False, chunk_seconds=0.02, geometry="g = 1\n")
+    rec = Recorder(tmp_path, rotate_bytes=60_000, keep_files=3, fsync=False, chunk_seconds=0.02, geometry="g = 1\n")
     rec.start()
     t0 = time.time()
     sent = 0
@@ -199,7 +199,7 @@ def test_retention_by_bytes(tmp_path: Path) -> None:
     for i in range(5):  # old files from an earlier run, 10 kB each
         (tmp_path / f"hexapose-2020010{i + 1}-000000.mcap").write_bytes(b"x" * 10_000)
     (tmp_path / "unrelated.mcap").write_bytes(b"y" * 50_000)
-    rec = Recorder(tmp_path, keep_bytes=25_000, fsync=False).start()
+    rec = Recorder(tmp_path, keep_bytes=25_000, dbc="VERSION \"\"\n", fsync=False).start()
     rec.close()
     names = sorted(p.name for p in tmp_path.iterdir())
     assert "unrelated.mcap" in names
