@@ -9,6 +9,7 @@ from .ik import inverse_kinematics, inverse_kinematics_batch, leg_direction
 from .measurement import Measurement
 from .pose import Pose
 from .solution import Solution, Status
+from .solving import METHOD_CODES, METHODS, STATUS_CODES, solve
 
 __all__ = [
     "BusError",
@@ -31,4 +32,8 @@ __all__ = [
     "inverse_kinematics",
     "inverse_kinematics_batch",
     "leg_direction",
+    "METHODS",
+    "METHOD_CODES",
+    "STATUS_CODES",
+    "solve",
 ]

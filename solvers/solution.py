@@ -33,8 +33,9 @@ class Solution:
     method: the method that ran (after "auto" resolution).
     candidates: every pose that fits the measurements the method used
         (best first); with two candidates and status AMBIGUOUS, both fit.
-    residuals: measured minus predicted at `pose`, for every measurement the
-        closed form did not use (keys "L1".."L6" leg lengths in m, "L7".."L9"
+    residuals: measured minus predicted at `pose`: after refinement for every
+        measurement present, without it for every measurement the closed form
+        did not use (keys "L1".."L6" leg lengths in m, "L7".."L9"
         passive lengths in m, "t1_i" / "t2_i" encoder angles of leg i in rad).
     cost: weighted sum of squared residuals / number of residuals (1 ~ at the noise).
     condition: condition figure of the step that fixes the pose (larger = worse;

@@ -1,0 +1,489 @@
+"""Small-vector kernel of the single-solve hot path (pure Python floats).
+
+At one pose per call the work is on 3-vectors and 3x3 matrices, where numpy's
+per-call overhead (about a microsecond) dominates the arithmetic.  So the single
+solve works on tuples of floats with the ``math`` module:
+
+- a position is a tuple ``(x, y, z)`` in metres, base frame;
+- a rotation is a row-major 9-tuple ``(r00, r01, r02, r10, ..., r22)`` mapping
+  platform coordinates to base coordinates.
+
+Per-geometry constants (joint centres as floats, sigmas, pair frames of the
+four_angles method, the factored passive-leg matrix) are computed once per
+:class:`~hexapose.solvers.geometry.Geometry` object and cached in a weak
+dictionary keyed by the geometry itself (see :func:`consts`).
+
+The measurement vector of one sample (:class:`Obs`) is ordered L1..L6,
+L7..L9 (passive), then per leg with encoders t1_i, t2_i.  Residuals are
+*measured minus predicted*, weighted by 1/sigma of each sensor.
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from typing import Any, Sequence
+
+from .geometry import Geometry
+from .measurement import Measurement
+
+Vec = tuple[float, float, float]
+Mat = tuple[float, float, float, float, float, float, float, float, float]
+
+IDENTITY: Mat = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+TWO_PI = 2.0 * math.pi
+
+
+# --------------------------------------------------------------------------- rotations
+
+
+def quat_to_mat(q: Sequence[float]) -> Mat:
+    """Row-major rotation of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return (
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    )  # fmt: skip
+
+
+def mat_to_quat(R: Sequence[float]) -> tuple[float, float, float, float]:
+    """Unit quaternion (w >= 0) of a row-major rotation (Shepperd's method)."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+    tr = r00 + r11 + r22
+    if tr >= r00 and tr >= r11 and tr >= r22:
+        s = math.sqrt(1.0 + tr) * 2
+        q = (0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s)
+    elif r00 >= r11 and r00 >= r22:
+        s = math.sqrt(1.0 + r00 - r11 - r22) * 2
+        q = ((r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s)
+    elif r11 >= r22:
+        s = math.sqrt(1.0 + r11 - r00 - r22) * 2
+        q = ((r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s)
+    else:
+        s = math.sqrt(1.0 + r22 - r00 - r11) * 2
+        q = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if q[0] < 0:
+        n = -n
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+
+
+def rotate_left(d0: float, d1: float, d2: float, R: Mat) -> Mat:
+    """Rot(dtheta) @ R, dtheta = (d0, d1, d2) a rotation vector in the base frame (rad)."""
+    th2 = d0 * d0 + d1 * d1 + d2 * d2
+    if th2 < 1e-16:
+        a = 1.0 - th2 / 6.0
+        b = 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / th2
+    # Q = I + a K + b K^2, K = [d]x
+    q00 = 1.0 - b * (d1 * d1 + d2 * d2)
+    q11 = 1.0 - b * (d0 * d0 + d2 * d2)
+    q22 = 1.0 - b * (d0 * d0 + d1 * d1)
+    q01 = -a * d2 + b * d0 * d1
+    q10 = a * d2 + b * d0 * d1
+    q02 = a * d1 + b * d0 * d2
+    q20 = -a * d1 + b * d0 * d2
+    q12 = -a * d0 + b * d1 * d2
+    q21 = a * d0 + b * d1 * d2
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+    return (
+        q00 * r00 + q01 * r10 + q02 * r20, q00 * r01 + q01 * r11 + q02 * r21, q00 * r02 + q01 * r12 + q02 * r22,
+        q10 * r00 + q11 * r10 + q12 * r20, q10 * r01 + q11 * r11 + q12 * r21, q10 * r02 + q11 * r12 + q12 * r22,
+        q20 * r00 + q21 * r10 + q22 * r20, q20 * r01 + q21 * r11 + q22 * r21, q20 * r02 + q21 * r12 + q22 * r22,
+    )  # fmt: skip
+
+
+def rotation_angle(R1: Mat, R2: Mat) -> float:
+    """Angle (rad) of R1^T R2."""
+    # trace(R1^T R2) = sum of elementwise products
+    tr = sum(a * b for a, b in zip(R1, R2))
+    # skew part of R1^T R2
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = R1
+    b00, b01, b02, b10, b11, b12, b20, b21, b22 = R2
+    m01 = a00 * b01 + a10 * b11 + a20 * b21
+    m10 = a01 * b00 + a11 * b10 + a21 * b20
+    m02 = a00 * b02 + a10 * b12 + a20 * b22
+    m20 = a02 * b00 + a12 * b10 + a22 * b20
+    m12 = a01 * b02 + a11 * b12 + a21 * b22
+    m21 = a02 * b01 + a12 * b11 + a22 * b21
+    s = math.sqrt((m21 - m12) ** 2 + (m02 - m20) ** 2 + (m10 - m01) ** 2)
+    return math.atan2(s, tr - 1.0)
+
+
+def wrap(a: float) -> float:
+    """Angle wrapped to (-pi, pi]."""
+    if -math.pi < a <= math.pi:
+        return a
+    return a - TWO_PI * math.floor((a + math.pi) / TWO_PI)
+
+
+def chi2_threshold(dof: int, z: float = 4.753424) -> float:
+    """Upper chi-square quantile for `dof` degrees of freedom (Wilson-Hilferty).
+
+    z is the standard normal quantile of the false-alarm probability; the
+    default 4.7534 is p = 1e-6 per sample (one false 'inconsistent' per
+    ~17 minutes at 1 kHz if the noise model is right).
+    """
+    if dof <= 0:
+        return 0.0
+    k = float(dof)
+    return k * (1.0 - 2.0 / (9.0 * k) + z * math.sqrt(2.0 / (9.0 * k))) ** 3
+
+
+# --------------------------------------------------------------------------- constants
+
+
+class Consts:
+    """Per-geometry constants of the pure-Python solvers (read-only after build)."""
+
+    def __init__(self, g: Geometry):
+        self.geometry_ref = weakref.ref(g)
+        self.a: list[Vec] = [tuple(float(x) for x in leg.base) for leg in g.legs]  # type: ignore[misc]
+        self.b: list[Vec] = [tuple(float(x) for x in leg.platform) for leg in g.legs]  # type: ignore[misc]
+        self.u: list[Vec] = [tuple(float(x) for x in leg.u) for leg in g.legs]  # type: ignore[misc]
+        self.v: list[Vec] = [tuple(float(x) for x in leg.v) for leg in g.legs]  # type: ignore[misc]
+        self.w: list[Vec] = [tuple(float(x) for x in leg.w) for leg in g.legs]  # type: ignore[misc]
+        self.ap: list[Vec] = [tuple(float(x) for x in p.base) for p in g.passive_legs]  # type: ignore[misc]
+        self.bp: list[Vec] = [tuple(float(x) for x in p.platform) for p in g.passive_legs]  # type: ignore[misc]
+        self.len_range = [(leg.min_length, leg.max_length) for leg in g.legs] + [(p.min_length, p.max_length) for p in g.passive_legs]
+        self.t1_range = [leg.t1_range for leg in g.legs]
+        self.t2_range = [leg.t2_range for leg in g.legs]
+        s = g.sensors
+        self.wL = 1.0 / s.length_sigma
+        self.wP = 1.0 / s.passive_sigma
+        self.wE = 1.0 / s.encoder_sigma
+        # characteristic length of the platform (m): converts rotation to displacement
+        self.ell = max(1e-3, sum(math.sqrt(x * x + y * y + z * z) for x, y, z in self.b) / 6.0)
+        self.pairs: dict[tuple[int, int], Any] = {}
+        self.passive: Any = None  # built lazily by methods.passive_consts
+        self.extra: dict[str, Any] = {}
+
+
+_CACHE: "weakref.WeakKeyDictionary[Geometry, Consts]" = weakref.WeakKeyDictionary()
+
+
+def consts(g: Geometry) -> Consts:
+    """The cached :class:`Consts` of geometry `g` (built on first use)."""
+    try:
+        return _CACHE[g]
+    except KeyError:
+        c = Consts(g)
+        _CACHE[g] = c
+        return c
+
+
+# --------------------------------------------------------------------------- observations
+
+
+class Obs:
+    """One measurement as flat float lists (see module docstring for the order)."""
+
+    __slots__ = ("L", "P", "enc", "names", "n", "has_t1", "has_t2")
+
+    def __init__(self, m: Measurement, n_passive: int):
+        self.L = m.lengths
+        self.P = m.passive[:n_passive] if n_passive else ()
+        # enc[i] = (t1, t2 or None) or None, i = 0..5
+        enc: list[tuple[float, float | None] | None] = [None] * 6
+        for leg, pair in m.angles.items():
+            enc[leg - 1] = pair
+        self.enc = enc
+        self.has_t1 = [e is not None for e in enc]
+        self.has_t2 = [e is not None and e[1] is not None for e in enc]
+        names = [f"L{i + 1}" for i in range(6)] + [f"L{7 + k}" for k in range(len(self.P))]
+        for i in range(6):
+            e = enc[i]
+            if e is not None:
+                names.append(f"t1_{i + 1}")
+                if e[1] is not None:
+                    names.append(f"t2_{i + 1}")
+        self.names = names
+        self.n = len(names)
+
+
+def leg_point(C: Consts, i: int, rho: float, t1: float, t2: float) -> Vec:
+    """B_i = a_i + rho n(t1, t2), base frame (leg index i is 0-based)."""
+    s2, c2 = math.sin(t2), math.cos(t2)
+    s1, c1 = math.sin(t1), math.cos(t1)
+    u, v, w, a = C.u[i], C.v[i], C.w[i], C.a[i]
+    k = rho * c2
+    return (
+        a[0] + rho * s2 * u[0] + k * (c1 * w[0] - s1 * v[0]),
+        a[1] + rho * s2 * u[1] + k * (c1 * w[1] - s1 * v[1]),
+        a[2] + rho * s2 * u[2] + k * (c1 * w[2] - s1 * v[2]),
+    )
+
+
+# --------------------------------------------------------------------------- residuals and Jacobian
+
+
+def residuals(C: Consts, o: Obs, p: Vec, R: Mat) -> list[float]:
+    """Weighted residuals (measured - predicted) / sigma, in Obs order."""
+    px, py, pz = p
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+    wL = C.wL
+    out: list[float] = []
+    ds: list[Vec] = []
+    L = o.L
+    for i in range(6):
+        bx, by, bz = C.b[i]
+        ax, ay, az = C.a[i]
+        dx = px + r00 * bx + r01 * by + r02 * bz - ax
+        dy = py + r10 * bx + r11 * by + r12 * bz - ay
+        dz = pz + r20 * bx + r21 * by + r22 * bz - az
+        ds.append((dx, dy, dz))
+        out.append((L[i] - math.sqrt(dx * dx + dy * dy + dz * dz)) * wL)
+    wP = C.wP
+    for k, Lk in enumerate(o.P):
+        bx, by, bz = C.bp[k]
+        ax, ay, az = C.ap[k]
+        dx = px + r00 * bx + r01 * by + r02 * bz - ax
+        dy = py + r10 * bx + r11 * by + r12 * bz - ay
+        dz = pz + r20 * bx + r21 * by + r22 * bz - az
+        out.append((Lk - math.sqrt(dx * dx + dy * dy + dz * dz)) * wP)
+    wE = C.wE
+    for i in range(6):
+        e = o.enc[i]
+        if e is None:
+            continue
+        dx, dy, dz = ds[i]
+        u, v, w = C.u[i], C.v[i], C.w[i]
+        X = dx * w[0] + dy * w[1] + dz * w[2]
+        Y = -(dx * v[0] + dy * v[1] + dz * v[2])
+        out.append(wrap(e[0] - math.atan2(Y, X)) * wE)
+        if e[1] is not None:
+            s = dx * u[0] + dy * u[1] + dz * u[2]
+            out.append((e[1] - math.atan2(s, math.sqrt(X * X + Y * Y))) * wE)
+    return out
+
+
+def linearise(C: Consts, o: Obs, p: Vec, R: Mat) -> tuple[list[float], list[tuple[float, ...]]]:
+    """Weighted residuals and weighted Jacobian rows d(predicted)/d(x) at (p, R).
+
+    x = (dp, dtheta): dp in metres (base frame), dtheta a small rotation vector
+    in the base frame (R <- Rot(dtheta) R).  Rows are 6-tuples, one per
+    measurement, in Obs order; residual = J dx to first order.
+    """
+    px, py, pz = p
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+    wL = C.wL
+    res: list[float] = []
+    rows: list[tuple[float, ...]] = []
+    legs: list[tuple[float, ...]] = []
+    L = o.L
+    for i in range(6):
+        bx, by, bz = C.b[i]
+        ax, ay, az = C.a[i]
+        qx = r00 * bx + r01 * by + r02 * bz
+        qy = r10 * bx + r11 * by + r12 * bz
+        qz = r20 * bx + r21 * by + r22 * bz
+        dx = px + qx - ax
+        dy = py + qy - ay
+        dz = pz + qz - az
+        rho = math.sqrt(dx * dx + dy * dy + dz * dz)
+        legs.append((dx, dy, dz, qx, qy, qz, rho))
+        res.append((L[i] - rho) * wL)
+        k = wL / rho
+        nx, ny, nz = dx * k, dy * k, dz * k
+        rows.append((nx, ny, nz, qy * nz - qz * ny, qz * nx - qx * nz, qx * ny - qy * nx))
+    wP = C.wP
+    for k_, Lk in enumerate(o.P):
+        bx, by, bz = C.bp[k_]
+        ax, ay, az = C.ap[k_]
+        qx = r00 * bx + r01 * by + r02 * bz
+        qy = r10 * bx + r11 * by + r12 * bz
+        qz = r20 * bx + r21 * by + r22 * bz
+        dx = px + qx - ax
+        dy = py + qy - ay
+        dz = pz + qz - az
+        rho = math.sqrt(dx * dx + dy * dy + dz * dz)
+        res.append((Lk - rho) * wP)
+        k = wP / rho
+        nx, ny, nz = dx * k, dy * k, dz * k
+        rows.append((nx, ny, nz, qy * nz - qz * ny, qz * nx - qx * nz, qx * ny - qy * nx))
+    wE = C.wE
+    for i in range(6):
+        e = o.enc[i]
+        if e is None:
+            continue
+        dx, dy, dz, qx, qy, qz, rho = legs[i]
+        u, v, w = C.u[i], C.v[i], C.w[i]
+        X = dx * w[0] + dy * w[1] + dz * w[2]
+        Y = -(dx * v[0] + dy * v[1] + dz * v[2])
+        hh = X * X + Y * Y
+        if hh < 1e-300:
+            hh = 1e-300
+        res.append(wrap(e[0] - math.atan2(Y, X)) * wE)
+        k = -wE / hh
+        gx = k * (X * v[0] + Y * w[0])
+        gy = k * (X * v[1] + Y * w[1])
+        gz = k * (X * v[2] + Y * w[2])
+        rows.append((gx, gy, gz, qy * gz - qz * gy, qz * gx - qx * gz, qx * gy - qy * gx))
+        if e[1] is not None:
+            s = dx * u[0] + dy * u[1] + dz * u[2]
+            h = math.sqrt(hh)
+            res.append((e[1] - math.atan2(s, h)) * wE)
+            # dt2/dd = (h u - (s/h) d_perp) / rho^2, d_perp = d - s u
+            k1 = wE * h / (rho * rho)
+            k2 = wE * s / (h * rho * rho)
+            gx = k1 * u[0] - k2 * (dx - s * u[0])
+            gy = k1 * u[1] - k2 * (dy - s * u[1])
+            gz = k1 * u[2] - k2 * (dz - s * u[2])
+            rows.append((gx, gy, gz, qy * gz - qz * gy, qz * gx - qx * gz, qx * gy - qy * gx))
+    return res, rows
+
+
+def normal_equations(res: Sequence[float], rows: Sequence[Sequence[float]]) -> tuple[list[list[float]], list[float]]:
+    """N = J^T J (6x6, full) and g = J^T r."""
+    n00 = n01 = n02 = n03 = n04 = n05 = 0.0
+    n11 = n12 = n13 = n14 = n15 = 0.0
+    n22 = n23 = n24 = n25 = 0.0
+    n33 = n34 = n35 = 0.0
+    n44 = n45 = 0.0
+    n55 = 0.0
+    g0 = g1 = g2 = g3 = g4 = g5 = 0.0
+    for (j0, j1, j2, j3, j4, j5), r in zip(rows, res):
+        n00 += j0 * j0; n01 += j0 * j1; n02 += j0 * j2; n03 += j0 * j3; n04 += j0 * j4; n05 += j0 * j5
+        n11 += j1 * j1; n12 += j1 * j2; n13 += j1 * j3; n14 += j1 * j4; n15 += j1 * j5
+        n22 += j2 * j2; n23 += j2 * j3; n24 += j2 * j4; n25 += j2 * j5
+        n33 += j3 * j3; n34 += j3 * j4; n35 += j3 * j5
+        n44 += j4 * j4; n45 += j4 * j5
+        n55 += j5 * j5
+        g0 += j0 * r; g1 += j1 * r; g2 += j2 * r; g3 += j3 * r; g4 += j4 * r; g5 += j5 * r  # fmt: skip
+    N = [
+        [n00, n01, n02, n03, n04, n05],
+        [n01, n11, n12, n13, n14, n15],
+        [n02, n12, n22, n23, n24, n25],
+        [n03, n13, n23, n33, n34, n35],
+        [n04, n14, n24, n34, n44, n45],
+        [n05, n15, n25, n35, n45, n55],
+    ]
+    return N, [g0, g1, g2, g3, g4, g5]
+
+
+def cholesky(N: list[list[float]]) -> list[list[float]] | None:
+    """Lower Cholesky factor of a symmetric positive definite 6x6 (None if not SPD).
+
+    A pivot below 1e-14 times the largest diagonal entry counts as singular.
+    """
+    n = len(N)
+    tol = 1e-14 * max(N[i][i] for i in range(n))
+    Lm = [[0.0] * n for _ in range(n)]
+    for j in range(n):
+        Lj = Lm[j]
+        s = N[j][j] - sum(x * x for x in Lj[:j])
+        if s <= tol:
+            return None
+        d = math.sqrt(s)
+        Lj[j] = d
+        for i in range(j + 1, n):
+            Li = Lm[i]
+            Li[j] = (N[i][j] - sum(Li[k] * Lj[k] for k in range(j))) / d
+    return Lm
+
+
+def chol_solve(Lm: list[list[float]], g: Sequence[float]) -> list[float]:
+    """Solve (L L^T) x = g."""
+    n = len(g)
+    y = [0.0] * n
+    for i in range(n):
+        Li = Lm[i]
+        y[i] = (g[i] - sum(Li[k] * y[k] for k in range(i))) / Li[i]
+    x = [0.0] * n
+    for i in range(n - 1, -1, -1):
+        x[i] = (y[i] - sum(Lm[k][i] * x[k] for k in range(i + 1, n))) / Lm[i][i]
+    return x
+
+
+def leverages(Lm: list[list[float]], rows: Sequence[Sequence[float]]) -> list[float]:
+    """Diagonal of the hat matrix J (J^T J)^-1 J^T, one per row."""
+    out = []
+    for row in rows:
+        # h = row^T N^-1 row = |L^-1 row|^2
+        n = len(row)
+        y = [0.0] * n
+        for i in range(n):
+            Li = Lm[i]
+            y[i] = (row[i] - sum(Li[k] * y[k] for k in range(i))) / Li[i]
+        out.append(sum(x * x for x in y))
+    return out
+
+
+# Generated straight-line code (no loops: about 4x faster than the loop form at n = 6).
+
+def _chol_solve6(N, g, tol):
+    """Unrolled Cholesky solve of the 6x6 SPD system N x = g; returns (x, factor) or (None, None)."""
+    n0 = N[0]; n1 = N[1]; n2 = N[2]; n3 = N[3]; n4 = N[4]; n5 = N[5]
+    s = n0[0]
+    if s <= tol:
+        return None, None
+    l00 = math.sqrt(s)
+    i0 = 1.0 / l00
+    l10 = (n1[0]) * i0
+    l20 = (n2[0]) * i0
+    l30 = (n3[0]) * i0
+    l40 = (n4[0]) * i0
+    l50 = (n5[0]) * i0
+    s = n1[1] - l10 * l10
+    if s <= tol:
+        return None, None
+    l11 = math.sqrt(s)
+    i1 = 1.0 / l11
+    l21 = (n2[1] - l20 * l10) * i1
+    l31 = (n3[1] - l30 * l10) * i1
+    l41 = (n4[1] - l40 * l10) * i1
+    l51 = (n5[1] - l50 * l10) * i1
+    s = n2[2] - l20 * l20 - l21 * l21
+    if s <= tol:
+        return None, None
+    l22 = math.sqrt(s)
+    i2 = 1.0 / l22
+    l32 = (n3[2] - l30 * l20 - l31 * l21) * i2
+    l42 = (n4[2] - l40 * l20 - l41 * l21) * i2
+    l52 = (n5[2] - l50 * l20 - l51 * l21) * i2
+    s = n3[3] - l30 * l30 - l31 * l31 - l32 * l32
+    if s <= tol:
+        return None, None
+    l33 = math.sqrt(s)
+    i3 = 1.0 / l33
+    l43 = (n4[3] - l40 * l30 - l41 * l31 - l42 * l32) * i3
+    l53 = (n5[3] - l50 * l30 - l51 * l31 - l52 * l32) * i3
+    s = n4[4] - l40 * l40 - l41 * l41 - l42 * l42 - l43 * l43
+    if s <= tol:
+        return None, None
+    l44 = math.sqrt(s)
+    i4 = 1.0 / l44
+    l54 = (n5[4] - l50 * l40 - l51 * l41 - l52 * l42 - l53 * l43) * i4
+    s = n5[5] - l50 * l50 - l51 * l51 - l52 * l52 - l53 * l53 - l54 * l54
+    if s <= tol:
+        return None, None
+    l55 = math.sqrt(s)
+    i5 = 1.0 / l55
+    y0 = (g[0]) * i0
+    y1 = (g[1] - l10 * y0) * i1
+    y2 = (g[2] - l20 * y0 - l21 * y1) * i2
+    y3 = (g[3] - l30 * y0 - l31 * y1 - l32 * y2) * i3
+    y4 = (g[4] - l40 * y0 - l41 * y1 - l42 * y2 - l43 * y3) * i4
+    y5 = (g[5] - l50 * y0 - l51 * y1 - l52 * y2 - l53 * y3 - l54 * y4) * i5
+    x5 = (y5) * i5
+    x4 = (y4 - l54 * x5) * i4
+    x3 = (y3 - l43 * x4 - l53 * x5) * i3
+    x2 = (y2 - l32 * x3 - l42 * x4 - l52 * x5) * i2
+    x1 = (y1 - l21 * x2 - l31 * x3 - l41 * x4 - l51 * x5) * i1
+    x0 = (y0 - l10 * x1 - l20 * x2 - l30 * x3 - l40 * x4 - l50 * x5) * i0
+    return [x0, x1, x2, x3, x4, x5], [[l00, 0.0, 0.0, 0.0, 0.0, 0.0], [l10, l11, 0.0, 0.0, 0.0, 0.0], [l20, l21, l22, 0.0, 0.0, 0.0], [l30, l31, l32, l33, 0.0, 0.0], [l40, l41, l42, l43, l44, 0.0], [l50, l51, l52, l53, l54, l55]]
+
+
+def solve_normal(N: list[list[float]], g: Sequence[float]) -> tuple[list[float] | None, list[list[float]] | None]:
+    """x = N^-1 g for the 6x6 normal matrix and its Cholesky factor; (None, None) when singular.
+
+    A pivot below 1e-14 times the largest diagonal entry counts as singular.
+    """
+    tol = 1e-14 * max(N[0][0], N[1][1], N[2][2], N[3][3], N[4][4], N[5][5])
+    return _chol_solve6(N, g, tol)  # type: ignore[no-any-return]
