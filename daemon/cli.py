@@ -19,6 +19,7 @@ from hexapose.solvers.errors import HexaposeError
 # (module, command name).  Add one line per subcommand; keep the list sorted by command.
 COMMANDS: list[tuple[str, str]] = [
     ("hexapose.daemon.cli_bench", "bench"),
+    ("hexapose.daemon.cli_dbc", "dbc"),
     ("hexapose.solvers.cli_solve", "solve"),
 ]
 
