@@ -48,6 +48,8 @@ def bus_config(
     try:
         cfg = dict(can.util.load_config(path=config_path, config=given, context=context))
     except can.CanInterfaceNotImplementedError as exc:
+        if '"None"' in str(exc):
+            raise BusError("no CAN interface given (use --interface, CAN_INTERFACE, can.rc or ~/can.conf)") from exc
         raise BusError(f"unknown CAN interface: {exc}") from exc
     except (ValueError, TypeError) as exc:
         raise BusError(f"bad CAN configuration: {exc}") from exc

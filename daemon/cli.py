@@ -20,6 +20,7 @@ from hexapose.solvers.errors import HexaposeError
 COMMANDS: list[tuple[str, str]] = [
     ("hexapose.daemon.cli_bench", "bench"),
     ("hexapose.daemon.cli_dbc", "dbc"),
+    ("hexapose.daemon.cli_sim", "sim"),
     ("hexapose.solvers.cli_solve", "solve"),
 ]
 

@@ -1,0 +1,84 @@
+"""`hexapose sim`: the plant simulator on any python-can bus.
+
+Example (real kernel path)::
+
+    hexapose sim -i socketcan -c vcan0 --rate 500 --duration 10 --trajectory sine --truth truth.jsonl \\
+        --fault drop=0.01 --fault bias=L3:2e-4 --fault from=3 --fault until=6
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from hexapose.solvers import Geometry
+from hexapose.solvers.errors import ConfigError
+from hexapose.solvers.noise import NoiseModel
+
+from .bus import add_bus_arguments, open_bus
+from .codec import Codec
+from .sim import Faults, Simulator, make_trajectory
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("sim", help="simulate the sensor nodes: trajectory -> IK -> sensor model -> DBC frames on a CAN bus")
+    add_bus_arguments(p)
+    p.add_argument("--geometry", type=Path, metavar="FILE", help="machine geometry TOML (default: shipped general-6-6); its encoders are sent")
+    p.add_argument("--dbc", type=Path, metavar="FILE", help="DBC file (default: shipped hexapose.dbc, hexapose_fd.dbc with --fd)")
+    p.add_argument("--rate", type=float, default=500.0, metavar="HZ", help="sensor sample rate (default 500)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--duration", type=float, metavar="S", help="seconds to run (default: until Ctrl-C)")
+    g.add_argument("--samples", type=int, metavar="N", help="samples to send")
+    p.add_argument("--trajectory", default="sine", metavar="KIND", help="static, sine, random or csv:FILE (default sine)")
+    p.add_argument("--amplitude", type=float, default=0.5, metavar="SCALE", help="fraction of the geometry's workspace half-widths (default 0.5)")
+    p.add_argument("--frequency", type=float, default=0.25, metavar="HZ", help="base frequency of sine / bandwidth/2 of random (default 0.25)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (noise, faults, random trajectory)")
+    p.add_argument("--no-noise", action="store_true", help="exact readings (no noise, no quantisation)")
+    p.add_argument("--length-sigma", type=float, metavar="M", help="length noise, 1 sigma (default: geometry [sensors])")
+    p.add_argument("--length-resolution", type=float, metavar="M", help="length quantisation step (default: geometry)")
+    p.add_argument("--encoder-bits", type=int, metavar="N", help="encoder resolution, bits per turn (default: geometry)")
+    p.add_argument("--latency", type=float, default=0.0, metavar="MS", help="delay from sampling instant to sending, ms")
+    p.add_argument("--jitter", type=float, default=0.0, metavar="MS", help="extra per-frame delay, uniform in [0, MS)")
+    p.add_argument("--fault", action="append", default=[], metavar="KEY=VALUE",
+                   help="inject a fault (repeatable): drop=P, drop_messages=NAME[,..], stuck=L3, bias=L2:1e-4, bad_crc=P, "
+                        "wrong_dlc=P, counter_jump=P, unknown_id=P, garbage=BURSTS_PER_S, burst=N, from=S, until=S")
+    p.add_argument("--truth", type=Path, metavar="FILE", help="write ground truth (.jsonl or .csv)")
+    p.add_argument("--fast", action="store_true", help="do not pace: send as fast as possible (tests)")
+    p.set_defaults(func=_do_sim)
+
+
+def _do_sim(args: argparse.Namespace) -> int:
+    geometry = Geometry.load(args.geometry) if args.geometry else Geometry.example("general-6-6")
+    codec = Codec.from_dbc(args.dbc, fd=args.fd)
+    if args.no_noise:
+        noise = NoiseModel()
+    else:
+        over: dict[str, object] = {}
+        if args.length_sigma is not None:
+            over["length_sigma"] = args.length_sigma
+            over["passive_sigma"] = args.length_sigma
+        if args.length_resolution is not None:
+            over["length_resolution"] = args.length_resolution
+        if args.encoder_bits is not None:
+            over["encoder_bits"] = args.encoder_bits
+        noise = NoiseModel.from_geometry(geometry, **over)
+    if args.samples is not None and args.samples < 0:
+        raise ConfigError("--samples must not be negative")
+    traj = make_trajectory(args.trajectory, geometry, scale=args.amplitude, frequency=args.frequency, seed=args.seed)
+    faults = Faults.parse(args.fault)
+    bus = open_bus(args.interface, args.channel, args.bitrate, args.fd, context=args.bus_context)
+    try:
+        sim = Simulator(geometry, codec, bus, traj, noise, args.rate, faults, args.truth,
+                        latency_s=args.latency / 1e3, jitter_s=args.jitter / 1e3, seed=args.seed, realtime=not args.fast)
+        print(f"hexapose sim: {geometry.name}, {len(sim.names)} sensors ({','.join(sim.names)}), {args.rate:g} Hz on "
+              f"{getattr(bus, 'channel_info', args.channel)}; Ctrl-C stops", file=sys.stderr)
+        try:
+            stats = sim.run(args.duration, args.samples)
+        except KeyboardInterrupt:
+            stats = sim.stats
+    finally:
+        bus.shutdown()
+    print(json.dumps(stats.to_dict()))
+    return 0

@@ -1,0 +1,204 @@
+"""Plant simulator on python-can's virtual bus: frames equal the IK of the truth, faults are counted."""
+
+from __future__ import annotations
+
+import json
+import math
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+from hexapose.daemon.codec import Codec
+from hexapose.daemon.sim import CsvTrajectory, Faults, Simulator, Sinusoid, SmoothRandom, Static, make_trajectory
+from hexapose.solvers import ConfigError, Geometry, Pose, inverse_kinematics
+from hexapose.solvers.noise import NoiseModel
+
+
+@pytest.fixture
+def channel():
+    ch = f"sim-{uuid.uuid4().hex}"
+    tx = can.Bus(interface="virtual", channel=ch)
+    rx = can.Bus(interface="virtual", channel=ch)
+    yield tx, rx
+    tx.shutdown()
+    rx.shutdown()
+
+
+def _drain(rx: can.BusABC) -> list[can.Message]:
+    out = []
+    while (m := rx.recv(0.05)) is not None:
+        out.append(m)
+    return out
+
+
+def test_sensor_set_follows_geometry_encoders(general: Geometry, planar9: Geometry) -> None:
+    assert Simulator.sensor_names(general) == ["L1", "L2", "L3", "L4", "L5", "L6", "t1_1", "t2_1", "t1_2", "t2_2"]
+    names = Simulator.sensor_names(planar9)
+    assert names[:6] == [f"L{k}" for k in range(1, 7)] and names[-3:] == ["L7", "L8", "L9"]
+    sim = Simulator(planar9, noise=NoiseModel(), rate_hz=100)
+    s = sim.generate_sample(0)
+    ids = {m.arbitration_id for m in s.frames}
+    assert ids == {m.frame_id for m in sim.codec.input_messages_for(names)}
+
+
+@pytest.mark.parametrize("fd", [False, True], ids=["classic", "fd"])
+def test_frames_carry_the_ik_of_the_truth(general: Geometry, channel, tmp_path, fd: bool) -> None:
+    tx, rx = channel
+    codec = Codec.from_dbc(fd=fd)
+    truth = tmp_path / "truth.jsonl"
+    sim = Simulator(general, Codec.from_dbc(fd=fd), tx, Sinusoid.default(general), NoiseModel(), rate_hz=200, truth_path=truth, realtime=False)
+    stats = sim.run(samples=300)
+    assert stats.samples == 300 and stats.send_errors == 0
+    frames = [codec.decode(m) for m in _drain(rx)]
+    assert all(f is not None for f in frames) and not codec.rejects
+    lines = [json.loads(x) for x in truth.read_text().splitlines()]
+    assert len(lines) == 300
+    assert set(lines[0]) >= {"sample", "t", "position", "quaternion"}
+    by_counter: dict[int, dict[str, float]] = {}
+    for f in frames:
+        by_counter.setdefault(f.sample, {}).update(f.values)
+    # the last `modulus` samples are unambiguous by counter
+    for rec in lines[-min(200, codec.sample_modulus):]:
+        assert rec["t"] == pytest.approx(rec["sample"] / 200)
+        got = by_counter[rec["counter"]]
+        ik = inverse_kinematics(general, Pose(rec["position"], rec["quaternion"]))
+        for k in range(6):
+            assert got[f"L{k + 1}"] == pytest.approx(ik.lengths[k], abs=2.5e-7 + 1e-12)
+        for leg in (1, 2):
+            assert got[f"t1_{leg}"] == pytest.approx(ik.angles[leg][0], abs=2.5e-7 + 1e-12)
+            assert got[f"t2_{leg}"] == pytest.approx(ik.angles[leg][1], abs=2.5e-7 + 1e-12)
+        assert "t1_3" not in got
+
+
+def test_noise_is_applied(general: Geometry) -> None:
+    sim = Simulator(general, trajectory=Static(Pose(general.home_position)), noise=NoiseModel(length_sigma=1e-5), rate_hz=100, seed=3)
+    ik = inverse_kinematics(general, Pose(general.home_position))
+    err = np.array([sim.generate_sample(k).values["L1"] - ik.lengths[0] for k in range(400)])
+    assert 0.7e-5 < err.std() < 1.3e-5 and abs(err.mean()) < 3e-6
+
+
+def _run_faults(general: Geometry, faults: Faults, n: int = 400, fd: bool = False):
+    sim = Simulator(general, Codec.from_dbc(fd=fd), None, Sinusoid.default(general), NoiseModel(), rate_hz=500, faults=faults, seed=7)
+    codec = Codec.from_dbc(fd=fd)
+    samples = [sim.generate_sample(k) for k in range(n)]
+    frames = [codec.decode(m) for s in samples for m in s.frames]
+    return sim, codec, samples, frames
+
+
+@pytest.mark.parametrize("fd", [False, True], ids=["classic", "fd"])
+def test_frame_faults_are_counted_by_reason(general: Geometry, fd: bool) -> None:
+    sim, codec, _, _ = _run_faults(general, Faults(bad_crc=0.05), fd=fd)
+    assert sim.stats.injected["bad_crc"] > 0
+    assert sum(n for (i, r), n in codec.rejects.items() if r == "crc") == sim.stats.injected["bad_crc"]
+
+    sim, codec, _, _ = _run_faults(general, Faults(wrong_dlc=0.05), fd=fd)
+    assert sim.stats.injected["wrong_dlc"] > 0
+    assert sum(n for (i, r), n in codec.rejects.items() if r == "dlc") == sim.stats.injected["wrong_dlc"]
+
+    sim, codec, _, _ = _run_faults(general, Faults(unknown_id=0.2), fd=fd)
+    assert sim.stats.injected["unknown_id"] > 0
+    assert sum(n for (i, r), n in codec.rejects.items() if r == "unknown_id") == sim.stats.injected["unknown_id"]
+
+    sim, codec, _, _ = _run_faults(general, Faults(counter_jump=0.05), fd=fd)
+    jumps = sim.stats.injected["counter_jump"]
+    assert jumps > 0 and not codec.rejects
+    for fid in {f for (f, _) in codec.events}:
+        assert codec.events[(fid, "counter_jump")] == jumps
+
+    sim, codec, _, frames = _run_faults(general, Faults(garbage_rate_hz=50.0, garbage_burst=30), fd=fd)
+    assert sim.stats.injected["garbage"] > 0
+    assert sum(codec.rejects.values()) == sim.stats.injected["garbage"]
+    assert sum(codec.accepted.values()) == 400 * (5 if not fd else 2)
+
+
+def test_drop_and_window(general: Geometry) -> None:
+    faults = Faults(drop=1.0, drop_messages=("HXP_LEN_34",), start_s=0.2, stop_s=0.4)
+    sim, codec, samples, _ = _run_faults(general, faults)
+    assert sim.stats.injected["drop"] == 100  # 0.2 s at 500 Hz, one message
+    missing = [s.sample for s in samples if 0x101 not in {m.arbitration_id for m in s.frames}]
+    assert missing == list(range(100, 200))
+    assert codec.events[(0x101, "counter_jump")] == 1
+
+
+def test_stuck_and_bias(general: Geometry) -> None:
+    sim, codec, samples, frames = _run_faults(general, Faults(stuck=("L3",), bias={"t1_2": 1e-3}, start_s=0.1))
+    l3 = [s.values["L3"] for s in samples]
+    assert len(set(l3[50:])) == 1 and len(set(l3[:50])) > 1
+    for s in samples[60:70]:
+        ik = inverse_kinematics(general, Pose(s.position, s.quaternion))
+        assert s.values["t1_2"] - ik.angles[2][0] == pytest.approx(1e-3, abs=1e-9)
+    assert sim.stats.injected["stuck"] == 350 and sim.stats.injected["bias"] == 350
+
+
+def test_faults_parse() -> None:
+    f = Faults.parse(["drop=0.1", "stuck=L3,L4", "bias=L2:1e-4", "bad_crc=0.01", "garbage=2", "burst=5", "from=1", "until=2.5",
+                      "drop_messages=HXP_LEN_12"])
+    assert f.drop == 0.1 and f.stuck == ("L3", "L4") and f.bias == {"L2": 1e-4} and f.garbage_rate_hz == 2
+    assert f.garbage_burst == 5 and f.start_s == 1 and f.stop_s == 2.5 and f.drop_messages == ("HXP_LEN_12",)
+    for bad in ("drop", "drop=2", "wobble=1", "bias=L2:x"):
+        with pytest.raises(ConfigError):
+            Faults.parse([bad])
+    with pytest.raises(ConfigError, match="no measurement"):
+        Simulator(faults=Faults(stuck=("L12",)))
+
+
+def test_trajectories(general: Geometry, tmp_path) -> None:
+    t = np.linspace(0, 10, 501)
+    for traj in (Sinusoid.default(general), SmoothRandom.default(general, seed=2), make_trajectory("static", general)):
+        p, q = traj.poses(t)
+        assert p.shape == (501, 3) and q.shape == (501, 4)
+        assert np.allclose(np.linalg.norm(q, axis=1), 1)
+        assert np.all(np.abs(p - general.home_position) <= np.array(general.workspace.position) * 0.5 + 1e-12)
+    p, _ = SmoothRandom.default(general, seed=2).poses(t)
+    assert np.max(np.abs(np.diff(p, axis=0))) < 0.01  # smooth: < 1 cm per 20 ms
+    csvp = tmp_path / "poses.csv"
+    csvp.write_text("t,x,y,z,roll,pitch,yaw\n0,0,0,0.7,0,0,0\n1,0.1,0,0.7,0,0,0.2\n")
+    traj = CsvTrajectory.load(csvp)
+    p, q = traj.poses(np.array([0.0, 0.5, 1.0, 2.0]))
+    assert p[:, 0] == pytest.approx([0, 0.05, 0.1, 0.1])
+    assert Pose(p[3], q[3]).rpy()[2] == pytest.approx(0.2)
+    assert Pose(p[1], q[1]).rpy()[2] == pytest.approx(0.1, abs=1e-3)
+    (tmp_path / "bad.csv").write_text("t,x,y\n0,1,2\n")
+    with pytest.raises(ConfigError, match="columns"):
+        CsvTrajectory.load(tmp_path / "bad.csv")
+    with pytest.raises(ConfigError, match="unknown trajectory"):
+        make_trajectory("zigzag", general)
+
+
+def test_realtime_thread_start_stop(general: Geometry, channel, tmp_path) -> None:
+    tx, rx = channel
+    truth = tmp_path / "t.csv"
+    sim = Simulator(general, None, tx, rate_hz=500, truth_path=truth, jitter_s=2e-4, latency_s=1e-4)
+    sim.start()
+    got = 0
+    while got < 50:
+        assert rx.recv(2.0) is not None
+        got += 1
+    stats = sim.stop()
+    assert not sim.running and stats.samples > 0 and stats.frames_sent >= 50
+    rows = truth.read_text().splitlines()
+    assert rows[0].startswith("sample,counter,t,mono,x,y,z,qw") and len(rows) == stats.samples + 1
+
+
+def test_run_needs_a_bus(general: Geometry) -> None:
+    with pytest.raises(ConfigError, match="bus"):
+        Simulator(general).run(samples=1)
+    with pytest.raises(ConfigError):
+        Simulator(general, rate_hz=0)
+
+
+def test_sim_command(channel, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    from hexapose.daemon.cli import main
+
+    tx, rx = channel
+    truth = tmp_path / "truth.jsonl"
+    name = tx.channel_info.removeprefix("Virtual bus channel ")
+    rc = main(["sim", "-i", "virtual", "-c", name, "--samples", "20", "--fast", "--truth", str(truth), "--fault", "bad_crc=1"])
+    assert rc == 0
+    stats = json.loads(capsys.readouterr().out)
+    assert stats["samples"] == 20 and stats["injected"]["bad_crc"] == 100
+    assert len(truth.read_text().splitlines()) == 20
+    assert math.isfinite(stats["elapsed_s"])
+    assert len(_drain(rx)) == 100
