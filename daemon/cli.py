@@ -18,6 +18,7 @@ from hexapose.solvers.errors import HexaposeError
 
 # (module, command name).  Add one line per subcommand; keep the list sorted by command.
 COMMANDS: list[tuple[str, str]] = [
+    ("hexapose.solvers.cli_accuracy", "accuracy"),
     ("hexapose.daemon.cli_bench", "bench"),
     ("hexapose.daemon.cli_dbc", "dbc"),
     ("hexapose.daemon.cli_sim", "sim"),

@@ -4,16 +4,23 @@ Suites live in the package that owns the work and are listed in SUITES.  A
 suite module exposes ``run(quick: bool) -> list[dict]``; each dict is one
 figure with at least ``name`` (str), ``unit`` (str, e.g. "us", "poses/s",
 "%"), ``median`` and ``p99`` (floats; for a throughput figure both may be the
-same number), and optionally ``n`` (samples), ``target`` (str, e.g. "<= 100")
-and ``note``.  Timings are wall-clock with time.perf_counter_ns unless a figure
+same number), and optionally ``n`` (samples), ``target`` (str, e.g. "<= 100"),
+``note`` and ``baseline`` (the name of another figure of the same suite and
+run, e.g. the lengths-only Newton beside a closed form: the table then shows
+the ratio).  Timings are wall-clock with time.perf_counter_ns unless a figure
 says otherwise.  ``--quick`` uses tiny sizes (CI smoke test, no meaning as a
-speed figure).
+speed figure).  ``bench all`` skips suites whose module is not built and lists
+them under ``"unavailable"``.
+
+``--json FILE`` keeps a run; ``--compare A.json B.json`` prints B/A ratios;
+``--report FILE.json [--loaded]`` prints the Markdown table the README quotes.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import json
 import os
 import platform
@@ -61,31 +68,82 @@ def machine_info() -> dict[str, Any]:
     }
 
 
-def run_suites(names: list[str], quick: bool) -> dict[str, Any]:
-    results: dict[str, Any] = {"machine": machine_info(), "quick": quick, "suites": {}}
+def available_suites() -> list[str]:
+    """Suites whose module is installed (a part not built yet has none)."""
+    return [name for name, mod in SUITES.items() if importlib.util.find_spec(mod) is not None]
+
+
+def run_suites(names: list[str], quick: bool, *, skip_missing: bool = False) -> dict[str, Any]:
+    """Run the named suites.  A missing suite module is an error, or, with
+    `skip_missing` (``bench all``), listed under ``"unavailable"``."""
+    results: dict[str, Any] = {"machine": machine_info(), "quick": quick, "suites": {}, "unavailable": {}}
     for name in names:
         module_name = SUITES[name]
         try:
             module = importlib.import_module(module_name)
         except ImportError as exc:
+            if skip_missing and getattr(exc, "name", None) == module_name:
+                results["unavailable"][name] = str(exc)
+                continue
             raise HexaposeError(f"bench suite '{name}' is not available: {exc}") from exc
-        results["suites"][name] = module.run(quick)
+        figures = module.run(quick)
+        _check_figures(name, figures)
+        results["suites"][name] = figures
     return results
 
 
-def format_table(results: dict[str, Any]) -> str:
+def _check_figures(suite: str, figures: Any) -> None:
+    if not isinstance(figures, list):
+        raise HexaposeError(f"bench suite '{suite}': run() must return a list of figures, got {type(figures).__name__}")
+    for f in figures:
+        missing = [k for k in ("name", "unit", "median", "p99") if not isinstance(f, dict) or k not in f]
+        if missing:
+            raise HexaposeError(f"bench suite '{suite}': figure {f!r} lacks {missing}")
+
+
+def baseline_ratio(figure: dict[str, Any], figures: list[dict[str, Any]]) -> float | None:
+    """How many times better `figure` is than the figure it names as ``baseline`` (same suite, same run).
+
+    For a time (unit "us", "ms", "s", "ns") better = faster: baseline / figure;
+    for a throughput (unit ending in "/s") figure / baseline.  None without a baseline.
+    """
+    name = figure.get("baseline")
+    if not name:
+        return None
+    base = next((f for f in figures if f["name"] == name), None)
+    if base is None or not base.get("median") or not figure.get("median"):
+        return None
+    if str(figure.get("unit", "")).endswith("/s"):
+        return float(figure["median"]) / float(base["median"])
+    return float(base["median"]) / float(figure["median"])
+
+
+def format_table(results: dict[str, Any], *, loaded: bool = False) -> str:
+    """The results as a Markdown table (what README's performance table is made of).
+
+    A figure with a ``baseline`` (e.g. the lengths-only Newton beside a closed
+    form) gets its ratio to that baseline, measured in the same run, in column
+    "x baseline".  `loaded` marks the numbers as measured on a loaded machine.
+    """
     lines = []
     m = results["machine"]
-    lines.append(f"machine: {m['cpu']}, {m['cores']} cores; Python {m['python']}, numpy {m['numpy']}; hexapose {m['hexapose']}")
+    g = lambda k: m.get(k, "?")  # noqa: E731 - a hand-made or older file may lack a key
+    lines.append(f"machine: {g('cpu')}, {g('cores')} cores; Python {g('python')}, numpy {g('numpy')}; hexapose {g('hexapose')}; {g('time')}")
     if results.get("quick"):
         lines.append("(--quick: tiny sizes, a smoke test, not a speed figure)")
+    if loaded:
+        lines.append("(loaded machine: other jobs shared the cores; to be re-measured on a quiet machine)")
+    if results.get("unavailable"):
+        lines.append(f"(suites not built yet: {', '.join(results['unavailable'])})")
     lines.append("")
-    lines.append("| suite | figure | median | p99 | unit | target | n |")
-    lines.append("| --- | --- | ---: | ---: | --- | --- | ---: |")
+    lines.append("| suite | figure | median | p99 | unit | target | x baseline | n |")
+    lines.append("| --- | --- | ---: | ---: | --- | --- | ---: | ---: |")
     for suite, figures in results["suites"].items():
         for f in figures:
+            r = baseline_ratio(f, figures)
+            rb = f"{r:.2f} (vs {f['baseline']})" if r is not None else ""
             lines.append(
-                f"| {suite} | {f['name']} | {_fmt(f['median'])} | {_fmt(f['p99'])} | {f['unit']} | {f.get('target', '')} | {f.get('n', '')} |"
+                f"| {suite} | {f['name']} | {_fmt(f['median'])} | {_fmt(f['p99'])} | {f['unit']} | {f.get('target', '')} | {rb} | {f.get('n', '')} |"
             )
     return "\n".join(lines)
 
@@ -99,35 +157,81 @@ def _fmt(x: Any) -> str:
 
 
 def compare(a: dict[str, Any], b: dict[str, Any]) -> str:
-    lines = ["| suite | figure | A median | B median | B/A |", "| --- | --- | ---: | ---: | ---: |"]
-    for suite, figs in b["suites"].items():
-        old = {f["name"]: f for f in a["suites"].get(suite, [])}
-        for f in figs:
-            o = old.get(f["name"])
+    """B/A ratios of the medians and p99s of every figure present in both runs.
+
+    A ratio above 1 is a larger number in B (slower for a time, faster for a
+    throughput).  Figures in only one run are listed as such.
+    """
+    ma, mb = a.get("machine", {}), b.get("machine", {})
+    lines = [
+        f"A: {ma.get('time', '?')} hexapose {ma.get('hexapose', '?')} on {ma.get('cpu', '?')}{' (quick)' if a.get('quick') else ''}",
+        f"B: {mb.get('time', '?')} hexapose {mb.get('hexapose', '?')} on {mb.get('cpu', '?')}{' (quick)' if b.get('quick') else ''}",
+        "",
+        "| suite | figure | unit | A median | B median | B/A median | B/A p99 |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: |",
+    ]
+    only: list[str] = []
+    for suite in dict.fromkeys([*a.get("suites", {}), *b.get("suites", {})]):
+        old = {f["name"]: f for f in a.get("suites", {}).get(suite, [])}
+        new = {f["name"]: f for f in b.get("suites", {}).get(suite, [])}
+        for name, f in new.items():
+            o = old.get(name)
             if o is None:
+                only.append(f"B only: {suite} / {name}")
                 continue
-            ratio = f["median"] / o["median"] if o["median"] else float("nan")
-            lines.append(f"| {suite} | {f['name']} | {_fmt(o['median'])} | {_fmt(f['median'])} | {ratio:.3f} |")
-    return "\n".join(lines)
+            lines.append(
+                f"| {suite} | {name} | {f['unit']} | {_fmt(o['median'])} | {_fmt(f['median'])} | {_ratio(f['median'], o['median'])} | {_ratio(f['p99'], o['p99'])} |"
+            )
+        only += [f"A only: {suite} / {name}" for name in old if name not in new]
+    return "\n".join(lines + ([""] + only if only else []))
+
+
+def _ratio(b: Any, a: Any) -> str:
+    try:
+        return f"{float(b) / float(a):.3f}" if float(a) else "n/a"
+    except (TypeError, ValueError):
+        return "n/a"
+
+
+def _load_results(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(Path(path).read_text())
+    except OSError as exc:
+        raise HexaposeError(f"{path}: cannot read: {exc}") from exc
+    except json.JSONDecodeError as exc:
+        raise HexaposeError(f"{path}: not a bench result (invalid JSON: {exc})") from exc
+    if not isinstance(data, dict) or not isinstance(data.get("suites"), dict) or "machine" not in data:
+        raise HexaposeError(f"{path}: not a bench result (needs 'machine' and 'suites'; write one with hexapose bench --json)")
+    return data
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("bench", help="run benchmarks (median/p99), print a table and write JSON")
-    p.add_argument("suites", nargs="*", choices=[*SUITES, "all"], default=["all"], metavar="SUITE", help=f"one or more of {', '.join(SUITES)}, all")
+    # no argparse `choices` here: with nargs="*" argparse checks the default list itself against them
+    p.add_argument("suites", nargs="*", default=[], metavar="SUITE", help=f"one or more of {', '.join(SUITES)}, all (default all)")
     p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke test, not a speed figure")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the results as JSON to FILE")
     p.add_argument("--compare", nargs=2, type=Path, metavar=("A.json", "B.json"), help="print B/A ratios of two result files and exit")
+    p.add_argument("--report", type=Path, metavar="FILE.json", help="print the Markdown table (README's performance table) of a result file and exit")
+    p.add_argument("--loaded", action="store_true", help="mark the table as measured on a loaded machine")
     p.set_defaults(func=_do_bench)
 
 
 def _do_bench(args: argparse.Namespace) -> int:
     if args.compare:
-        a, b = (json.loads(Path(x).read_text()) for x in args.compare)
+        a, b = (_load_results(x) for x in args.compare)
         print(compare(a, b))
         return 0
-    names = list(SUITES) if (not args.suites or "all" in args.suites) else list(dict.fromkeys(args.suites))
-    results = run_suites(names, args.quick)
-    print(format_table(results))
+    if args.report:
+        print(format_table(_load_results(args.report), loaded=args.loaded))
+        return 0
+    unknown = [x for x in args.suites if x not in SUITES and x != "all"]
+    if unknown:
+        raise HexaposeError(f"unknown bench suite(s) {', '.join(unknown)} (choose from {', '.join(SUITES)}, all)")
+    run_all = not args.suites or "all" in args.suites
+    names = list(SUITES) if run_all else list(dict.fromkeys(args.suites))
+    results = run_suites(names, args.quick, skip_missing=run_all)
+    print(format_table(results, loaded=args.loaded))
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
         print(f"\nwrote {args.json}", file=sys.stderr)
