@@ -21,8 +21,11 @@ COMMANDS: list[tuple[str, str]] = [
     ("hexapose.solvers.cli_accuracy", "accuracy"),
     ("hexapose.daemon.cli_bench", "bench"),
     ("hexapose.daemon.cli_dbc", "dbc"),
+    ("hexapose.daemon.cli_demo", "demo"),
+    ("hexapose.daemon.cli_run", "run"),
     ("hexapose.daemon.cli_sim", "sim"),
     ("hexapose.solvers.cli_solve", "solve"),
+    ("hexapose.daemon.cli_status", "status"),
 ]
 
 

@@ -1,0 +1,498 @@
+"""The daemon's per-tick logic, free of I/O: assemble coherent sample sets,
+decide stale / solve / choose, count diagnostics.
+
+The shell (:mod:`hexapose.daemon.run`) owns the bus, the clock and the
+sockets; it feeds decoded frames in with :func:`ingest` as they arrive and
+calls :func:`step` once per loop slot.  Tests and replay call the same two
+functions with recorded frames and invented times, no bus needed.
+
+Times: ``now`` and frame ``arrival`` are monotonic seconds (the loop's
+clock); ``SensorFrame.timestamp`` is the bus receive timestamp (python-can's,
+wall-clock seconds), used only for the input-to-output latency figure.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence
+
+import numpy as np
+
+from hexapose.solvers.errors import MeasurementError
+from hexapose.solvers.geometry import Geometry
+from hexapose.solvers.measurement import Measurement
+from hexapose.solvers.pose import Pose
+from hexapose.solvers.solution import Solution, Status
+
+from .config import DaemonConfig
+
+# Integer status codes shared with the DBC value tables and the logs (PLAN.md).
+STATUS_CODES: dict[str, int] = {
+    "unique": 0,
+    "ambiguous": 1,
+    "degenerate": 2,
+    "inconsistent": 3,
+    "no_solution": 4,
+    "stale": 5,
+    "no_data": 6,
+}
+METHOD_CODES: dict[str, int] = {
+    "six_angles": 1,
+    "four_angles": 2,
+    "three_angles": 3,
+    "passive_legs": 4,
+    "lengths_only": 5,
+}
+
+
+class FrameLike(Protocol):
+    """What the loop needs of a decoded input frame (``hexapose.daemon.codec.SensorFrame``)."""
+
+    sample: int
+    timestamp: float
+    arbitration_id: int
+    values: Mapping[str, float]
+
+
+# --------------------------------------------------------------------------- sliding windows
+
+
+class Window:
+    """Fixed-size ring of the last `size` floats; percentiles on demand (cheap to push)."""
+
+    __slots__ = ("_buf", "_n", "_i", "size", "max_ever", "count")
+
+    def __init__(self, size: int):
+        self.size = size
+        self._buf = np.zeros(size)
+        self._n = 0
+        self._i = 0
+        self.max_ever = 0.0
+        self.count = 0
+
+    def push(self, x: float) -> None:
+        self._buf[self._i] = x
+        self._i = (self._i + 1) % self.size
+        if self._n < self.size:
+            self._n += 1
+        self.count += 1
+        if x > self.max_ever:
+            self.max_ever = x
+
+    def values(self) -> np.ndarray:
+        return self._buf[: self._n].copy()
+
+    def summary(self, scale: float = 1.0) -> dict[str, float | int | None]:
+        """p50 / p99 / max over the window and the all-time max, times `scale`."""
+        v = self._buf[: self._n]
+        if self._n == 0:
+            return {"n": 0, "p50": None, "p99": None, "max": None, "max_ever": None}
+        p50, p99 = np.percentile(v, [50, 99])
+        return {
+            "n": self._n,
+            "p50": float(p50) * scale,
+            "p99": float(p99) * scale,
+            "max": float(v.max()) * scale,
+            "max_ever": self.max_ever * scale,
+        }
+
+
+# --------------------------------------------------------------------------- coherent sample sets
+
+
+@dataclass(frozen=True, slots=True)
+class SampleSet:
+    """All required readings of one sampling instant.
+
+    sample: the shared sample counter.  values: measurement name -> SI value.
+    completed: monotonic time (s) the last required frame arrived.
+    newest_rx: the newest bus receive timestamp among its frames (python-can, s).
+    """
+
+    sample: int
+    values: Mapping[str, float]
+    completed: float
+    newest_rx: float
+
+
+class _Pending:
+    __slots__ = ("values", "missing", "newest_rx", "first")
+
+    def __init__(self, required: frozenset[str], first: float):
+        self.values: dict[str, float] = {}
+        self.missing = set(required)
+        self.newest_rx = -math.inf
+        self.first = first
+
+
+class Assembler:
+    """Keeps the newest coherent sample set.
+
+    A frame joins the set of its own sample counter; a set is complete when
+    every name in `required` has arrived.  Frames of an instant not newer than
+    the newest complete set are dropped (counted ``late``), so an older instant
+    never mixes with a newer one.  Counters wrap at `modulo`: b is newer than a
+    when 0 < (b - a) mod modulo < modulo / 2.  After `resync_after` seconds
+    without a complete set any counter is accepted again (a sensor restart).
+    """
+
+    def __init__(self, required: Iterable[str], modulo: int = 256, *, resync_after: float = 0.1, max_pending: int = 8):
+        self.required = frozenset(required)
+        self.modulo = int(modulo)
+        self.half = self.modulo // 2
+        self.resync_after = resync_after
+        self.max_pending = max_pending
+        self.pending: dict[int, _Pending] = {}
+        self.latest: SampleSet | None = None
+        self.completed = 0
+        self.late = 0
+        self.abandoned = 0
+        self.resyncs = 0
+
+    def newer(self, b: int, a: int) -> bool:
+        """Serial-number comparison with wrap: is counter b after counter a?"""
+        d = (b - a) % self.modulo
+        return 0 < d < self.half
+
+    def add(self, frame: FrameLike, arrival: float) -> bool:
+        """Add one decoded frame received at monotonic `arrival`; True when it completed a newer set."""
+        s = frame.sample
+        latest = self.latest
+        if latest is not None and not self.newer(s, latest.sample):
+            if arrival - latest.completed <= self.resync_after:
+                self.late += 1
+                return False
+            self.resyncs += 1
+            self.latest = latest = None
+            self.abandoned += len(self.pending)
+            self.pending.clear()
+        p = self.pending.get(s)
+        if p is None:
+            if len(self.pending) >= self.max_pending:
+                oldest = min(self.pending, key=lambda k: self.pending[k].first)
+                del self.pending[oldest]
+                self.abandoned += 1
+            p = self.pending[s] = _Pending(self.required, arrival)
+        values = frame.values
+        p.values.update(values)
+        p.missing.difference_update(values.keys())
+        if frame.timestamp > p.newest_rx:
+            p.newest_rx = frame.timestamp
+        if p.missing:
+            return False
+        self.latest = SampleSet(sample=s, values=p.values, completed=arrival, newest_rx=p.newest_rx)
+        self.completed += 1
+        # Everything not newer than s is now an older instant: drop it.
+        for k in [k for k in self.pending if not self.newer(k, s)]:
+            if k != s:
+                self.abandoned += 1
+            del self.pending[k]
+        return True
+
+
+def required_names(geometry: Geometry, legs: Sequence[int] = ()) -> tuple[str, ...]:
+    """Measurement names a coherent set must hold: L1..L6, the passive lengths,
+    and the fitted encoders of `legs` (all fitted legs when empty)."""
+    names = [f"L{i}" for i in range(1, 7)]
+    names += [f"L{7 + j}" for j in range(len(geometry.passive_legs))]
+    encoders = geometry.encoders
+    for leg in legs or sorted(encoders):
+        for e in encoders.get(leg, ()):
+            names.append(f"{e}_{leg}")
+    return tuple(names)
+
+
+# --------------------------------------------------------------------------- diagnostics and state
+
+
+@dataclass
+class Diagnostics:
+    """Counters and windows the loop maintains each tick (cheap: integer adds and ring writes)."""
+
+    window: int = 4096
+    ticks: int = 0
+    solves: int = 0
+    stale_ticks: int = 0
+    no_data_ticks: int = 0
+    valid_ticks: int = 0
+    continuity_ticks: int = 0
+    deadline_misses: int = 0
+    skipped_slots: int = 0
+    measurement_errors: int = 0
+    solver_errors: int = 0
+    status_counts: collections.Counter[str] = field(default_factory=collections.Counter)
+    solve_time: Window = field(init=False)
+    latency: Window = field(init=False)
+    jitter: Window = field(init=False)
+    tick_cpu: Window = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.solve_time = Window(self.window)
+        self.latency = Window(self.window)
+        self.jitter = Window(self.window)
+        self.tick_cpu = Window(self.window)
+
+
+@dataclass(frozen=True, slots=True)
+class TickOutput:
+    """What one tick decided.
+
+    status: status name (STATUS_CODES keys).  valid: the pose may be used.
+    continuity: an ambiguous solve resolved by continuity (valid, flagged).
+    pose: the published pose (None unless valid).  solution: the solver's
+    record (None on stale / no_data, or the cached one when `fresh` is False).
+    sample: the sample counter of the set used (None on no_data).
+    fresh: this tick solved a set not solved before.
+    newest_rx: newest input-frame receive timestamp of the set (bus clock, s).
+    age: age of the set at `now` (s).  solve_time: s, 0 when not solved this tick.
+    messages: frames to send (pose, status, maybe heartbeat).
+    """
+
+    now: float
+    status: str
+    valid: bool
+    continuity: bool
+    pose: Pose | None
+    solution: Solution | None
+    sample: int | None
+    fresh: bool
+    newest_rx: float
+    age: float
+    solve_time: float
+    messages: tuple[Any, ...] = ()
+
+    @property
+    def status_code(self) -> int:
+        return STATUS_CODES[self.status]
+
+    def to_dict(self) -> dict[str, Any]:
+        sol = self.solution
+        return {
+            "status": self.status,
+            "status_code": self.status_code,
+            "valid": self.valid,
+            "continuity": self.continuity,
+            "sample": self.sample,
+            "age_ms": None if not math.isfinite(self.age) else self.age * 1000.0,
+            "pose": self.pose.to_dict() if self.pose is not None else None,
+            "method": sol.method if sol is not None else None,
+            "candidates": len(sol.candidates) if sol is not None else 0,
+            "worst": sol.worst if sol is not None else None,
+            "message": sol.message if sol is not None else "",
+            "cost": (None if sol is None or not math.isfinite(sol.cost) else float(sol.cost)),
+        }
+
+
+Encoder = Callable[["DaemonState", TickOutput], list[Any]]
+"""Builds the frames of one tick (pose/status/heartbeat) from its decision."""
+
+SolveFn = Callable[..., Solution]
+
+
+def _default_solve() -> SolveFn:
+    from hexapose.solvers import solve  # the solvers helper's entry point
+
+    return solve  # type: ignore[no-any-return]
+
+
+@dataclass
+class DaemonState:
+    """Everything :func:`step` carries from one tick to the next."""
+
+    config: DaemonConfig
+    assembler: Assembler
+    solve: SolveFn
+    encode: Encoder | None = None
+    clock: Callable[[], float] = time.perf_counter
+    diag: Diagnostics = field(default_factory=Diagnostics)
+    last: TickOutput | None = None
+    last_valid_pose: Pose | None = None
+    last_valid_time: float = -math.inf
+    cached_sample: int | None = None
+    cached: tuple[str, bool, bool, Pose | None, Solution | None] | None = None
+    next_heartbeat: float = -math.inf
+    heartbeat_counter: int = 0
+    _names: tuple[tuple[str, ...], dict[int, tuple[str, str | None]], tuple[str, ...]] | None = None
+
+    @classmethod
+    def from_config(
+        cls,
+        config: DaemonConfig,
+        *,
+        modulo: int = 256,
+        solve: SolveFn | None = None,
+        encode: Encoder | None = None,
+    ) -> "DaemonState":
+        geometry = config.geometry.geometry
+        resync = max(0.1, 20 * config.loop.period)
+        assembler = Assembler(required_names(geometry, config.solver.legs), modulo, resync_after=resync)
+        return cls(
+            config=config,
+            assembler=assembler,
+            solve=solve or _default_solve(),
+            encode=encode,
+            diag=Diagnostics(window=config.loop.window),
+        )
+
+    def measurement(self, values: Mapping[str, float]) -> Measurement:
+        """The solver's Measurement from a coherent set's values (names as in PLAN.md)."""
+        if self._names is None:
+            geometry = self.config.geometry.geometry
+            lengths = tuple(f"L{i}" for i in range(1, 7))
+            encoders = geometry.encoders
+            angles: dict[int, tuple[str, str | None]] = {}
+            for leg in self.config.solver.legs or sorted(encoders):
+                fitted = encoders.get(leg, ())
+                if "t1" in fitted:
+                    angles[leg] = (f"t1_{leg}", f"t2_{leg}" if "t2" in fitted else None)
+            passive = tuple(f"L{7 + j}" for j in range(len(geometry.passive_legs)))
+            self._names = (lengths, angles, passive)
+        lengths, angles, passive = self._names
+        return Measurement(
+            tuple(values[n] for n in lengths),
+            {leg: (values[a], values[b] if b is not None else None) for leg, (a, b) in angles.items()},
+            tuple(values[n] for n in passive),
+        )
+
+
+# --------------------------------------------------------------------------- the pure-ish core
+
+
+def ingest(state: DaemonState, frame: FrameLike, arrival: float) -> bool:
+    """Feed one decoded frame (received at monotonic `arrival`); True when a newer coherent set completed."""
+    return state.assembler.add(frame, arrival)
+
+
+def choose(state: DaemonState, solution: Solution, now: float) -> tuple[str, bool, bool, Pose | None]:
+    """(status, valid, continuity, pose) for one solution under the configured ambiguity policy.
+
+    Only UNIQUE is valid as is.  AMBIGUOUS is valid (flagged ``continuity``)
+    only with policy "continuity", a previous valid pose at most
+    ``continuity_max_age_ms`` old, exactly one candidate within
+    ``continuity_max_step_m`` / ``continuity_max_angle_rad`` of it.
+    """
+    status = solution.status.value
+    if solution.status is Status.UNIQUE and solution.pose is not None:
+        return status, True, False, solution.pose
+    if solution.status is Status.AMBIGUOUS:
+        cfg = state.config.solver
+        prev = state.last_valid_pose
+        if cfg.ambiguity == "continuity" and prev is not None and now - state.last_valid_time <= cfg.continuity_max_age_ms / 1000.0:
+            near = []
+            for cand in solution.candidates or ((solution.pose,) if solution.pose is not None else ()):
+                dp, ang = cand.distance(prev)
+                if dp <= cfg.continuity_max_step_m and ang <= cfg.continuity_max_angle_rad:
+                    near.append(cand)
+            if len(near) == 1:
+                return status, True, True, near[0]
+    return status, False, False, None
+
+
+def step(state: DaemonState, frames: Iterable[tuple[FrameLike, float]], now: float) -> tuple[DaemonState, TickOutput]:
+    """One loop tick at monotonic time `now` (s).
+
+    `frames`: (decoded frame, monotonic arrival time) pairs not yet ingested
+    (the live loop ingests as frames arrive and passes none).  Takes the newest
+    coherent set; older than ``loop.max_age`` -> ``stale``; never any -> ``no_data``;
+    else solves it (once per set; a set already solved is published again from
+    the cache) with the previous valid pose as prior, and chooses.  Returns the
+    state (same object, updated) and the tick's decision with its frames.
+    """
+    for frame, arrival in frames:
+        state.assembler.add(frame, arrival)
+    d = state.diag
+    d.ticks += 1
+    latest = state.assembler.latest
+    solution: Solution | None = None
+    fresh = False
+    solve_time = 0.0
+    if latest is None:
+        status, valid, continuity, pose, sample, age, rx = "no_data", False, False, None, None, math.inf, math.nan
+        d.no_data_ticks += 1
+    else:
+        sample, age, rx = latest.sample, now - latest.completed, latest.newest_rx
+        if age > state.config.loop.max_age:
+            status, valid, continuity, pose = "stale", False, False, None
+            d.stale_ticks += 1
+        elif state.cached is not None and state.cached_sample == latest.sample:
+            status, valid, continuity, pose, solution = state.cached
+        else:
+            fresh = True
+            t0 = state.clock()
+            solution = _solve(state, latest.values)
+            solve_time = state.clock() - t0
+            d.solves += 1
+            d.solve_time.push(solve_time)
+            if solution is None:
+                status, valid, continuity, pose = "no_solution", False, False, None
+            else:
+                status, valid, continuity, pose = choose(state, solution, now)
+            state.cached_sample = latest.sample
+            state.cached = (status, valid, continuity, pose, solution)
+    if valid:
+        d.valid_ticks += 1
+        if continuity:
+            d.continuity_ticks += 1
+        if fresh:
+            state.last_valid_pose = pose
+            state.last_valid_time = latest.completed if latest is not None else now
+    d.status_counts[status] += 1
+    out = TickOutput(
+        now=now,
+        status=status,
+        valid=valid,
+        continuity=continuity,
+        pose=pose if valid else None,
+        solution=solution,
+        sample=sample,
+        fresh=fresh,
+        newest_rx=rx,
+        age=age,
+        solve_time=solve_time,
+    )
+    if state.encode is not None:
+        out = _with_messages(out, state.encode(state, out))
+    state.last = out
+    return state, out
+
+
+def _with_messages(out: TickOutput, messages: list[Any]) -> TickOutput:
+    return TickOutput(
+        now=out.now,
+        status=out.status,
+        valid=out.valid,
+        continuity=out.continuity,
+        pose=out.pose,
+        solution=out.solution,
+        sample=out.sample,
+        fresh=out.fresh,
+        newest_rx=out.newest_rx,
+        age=out.age,
+        solve_time=out.solve_time,
+        messages=tuple(messages),
+    )
+
+
+def _solve(state: DaemonState, values: Mapping[str, float]) -> Solution | None:
+    """Solve one set; a bad measurement or a solver exception is counted, never raised into the loop."""
+    try:
+        m = state.measurement(values)
+    except (MeasurementError, KeyError):
+        state.diag.measurement_errors += 1
+        return None
+    cfg = state.config.solver
+    try:
+        return state.solve(
+            state.config.geometry.geometry,
+            m,
+            cfg.method,
+            prior=state.last_valid_pose,
+            refine=cfg.refine,
+            legs=list(cfg.legs) or None,
+        )
+    except Exception:  # noqa: BLE001 - a solver bug must not stop the loop; counted and reported
+        state.diag.solver_errors += 1
+        return None

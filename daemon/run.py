@@ -1,0 +1,663 @@
+"""The daemon's imperative shell: bus, clock, signals, status socket, recorder, systemd.
+
+:class:`Daemon` runs the fixed-rate loop on the monotonic clock.  Slot k is
+``[t0 + k T, t0 + (k+1) T)`` with ``T = 1 / loop.rate_hz`` (absolute
+deadlines: no drift).  In each slot the loop receives frames (decoding and
+assembling them as they arrive) and runs exactly one tick:
+
+- trigger "data" (default): as soon as a newer coherent sample set is
+  complete, else at 80 % of the slot (so that the tick still ends in its slot);
+- trigger "deadline": at the start of the slot.
+
+A tick that ends after its slot's end is a deadline miss; the schedule then
+skips ahead to the slot that contains "now" (no burst of catch-up ticks) and
+counts the skipped slots.  WATCHDOG=1 is sent from the loop only after ticks
+that ended on time.
+
+Bus failures (an exception from recv/send, the interface deleted or
+re-created) never stop the daemon: the bus is shut down, the failure
+counted and reported, and reopened with exponential back-off
+(``bus.reopen_min_s`` .. ``bus.reopen_max_s``); ticks go on (``stale``).
+"""
+
+from __future__ import annotations
+
+import errno as errno_mod
+import logging
+import math
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from collections import Counter
+from typing import Any, Callable
+
+import can
+
+from hexapose.solvers.errors import BusError, HexaposeError, RecordingError
+
+from .config import DaemonConfig
+from .loop import METHOD_CODES, STATUS_CODES, DaemonState, TickOutput, ingest, step
+from .notify import Notifier
+
+log = logging.getLogger("hexapose.daemon")
+
+BusFactory = Callable[[], can.BusABC]
+
+_FATAL_ERRNO = {errno_mod.ENETDOWN, errno_mod.ENODEV, errno_mod.ENXIO, errno_mod.EBADF, errno_mod.ENOTCONN, errno_mod.EPIPE}
+
+
+def _snapshot(counter: Counter[Any]) -> dict[Any, int]:
+    """Copy a Counter another thread may be inserting into (retry on a concurrent resize)."""
+    for _ in range(5):
+        try:
+            return dict(counter)
+        except RuntimeError:
+            continue
+    return {}
+
+
+class Daemon:
+    """One running hexapose daemon.
+
+    config: the validated configuration.
+    bus_factory: opens the bus (with kernel filters); default: python-can from ``[bus]``
+        through :func:`hexapose.daemon.bus.open_bus`.
+    codec: the frame codec; default ``Codec.from_dbc(config.bus.dbc, fd=config.bus.fd)``.
+    recorder: a started-or-not Recorder, None (recording off), or "config" to build
+        one from ``[recording]`` when enabled.
+    notifier: systemd notify; default from the environment (a no-op outside systemd).
+    serve_status: serve the status socket of ``[status]``.
+    on_tick: optional callback(out, t_send_wall) after each tick (demo / tests).
+    """
+
+    def __init__(
+        self,
+        config: DaemonConfig,
+        *,
+        bus_factory: BusFactory | None = None,
+        codec: Any = None,
+        recorder: Any = "config",
+        notifier: Notifier | None = None,
+        serve_status: bool | None = None,
+        solve: Any = None,
+        on_tick: Callable[[TickOutput, float], None] | None = None,
+    ):
+        self.config = config
+        if codec is None:
+            from .codec import Codec
+
+            codec = Codec.from_dbc(config.bus.dbc, fd=config.bus.fd)
+        self.codec = codec
+        self.bus_factory = bus_factory or self._default_bus_factory
+        self.notifier = notifier if notifier is not None else Notifier()
+        self.serve_status = config.status.enabled if serve_status is None else serve_status
+        self.on_tick = on_tick
+        modulo = int(getattr(codec, "counter_modulo", 256))
+        self.state = DaemonState.from_config(config, modulo=modulo, solve=solve, encode=self._encode)
+        self.recorder = self._make_recorder() if recorder == "config" else recorder
+        self.bus: can.BusABC | None = None
+        self.started_wall = time.time()
+        self.started_mono = time.monotonic()
+        # bus diagnostics
+        self.frames_received = 0
+        self.frames_sent = 0
+        self.error_frames = 0
+        self.bus_failures = 0
+        self.bus_opens = 0
+        self.send_errors = 0
+        self.bus_state = "closed"
+        self.last_bus_error: str | None = None
+        self._backoff = config.bus.reopen_min_s
+        self._next_open = 0.0
+        self._ifindex: int | None = None
+        self._next_if_check = 0.0
+        self._got_frame_since_open = False
+        # loop bookkeeping
+        self._stop = False
+        self._rotate = False
+        self._fresh = False
+        self._last_tick_start = math.nan
+        self._slot = 0
+        self._running = False
+        self.ready = threading.Event()
+        self._status_server: Any = None
+        self._last_status_line = ""
+        self._next_status_notify = 0.0
+        self._next_diag = 0.0
+        self.loop_cpu = 0.0
+        self.loop_wall = 0.0
+        self.stop_reason = ""
+
+    # ------------------------------------------------------------------ construction helpers
+
+    def _default_bus_factory(self) -> can.BusABC:
+        from .bus import open_bus
+
+        b = self.config.bus
+        return open_bus(
+            interface=b.interface,
+            channel=b.channel,
+            bitrate=b.bitrate,
+            fd=b.fd,
+            can_filters=self.can_filters(),
+            **dict(b.options),
+        )
+
+    def can_filters(self) -> list[dict[str, Any]]:
+        """Kernel receive filters: exactly the codec's input identifiers."""
+        ext = getattr(self.codec, "is_extended", None)
+        out = []
+        for i in sorted(self.codec.input_ids):
+            extended = bool(ext(i)) if callable(ext) else i > 0x7FF
+            out.append({"can_id": i, "can_mask": 0x1FFFFFFF if extended else 0x7FF, "extended": extended})
+        return out
+
+    def _make_recorder(self) -> Any:
+        r = self.config.recording
+        if not r.enabled:
+            return None
+        try:
+            from hexapose.replay.recorder import Recorder
+        except ImportError as exc:
+            raise RecordingError(f"recording is enabled but the recorder is not available: {exc}") from exc
+        geometry_file = self.config.geometry.file
+        geometry_src: Any = None
+        if geometry_file.startswith("example:"):
+            from hexapose.solvers.geometry import example_path
+
+            geometry_src = example_path(geometry_file.split(":", 1)[1])
+        else:
+            geometry_src = geometry_file
+        return Recorder(
+            r.directory,
+            dbc=self.config.bus.dbc,
+            geometry=geometry_src,
+            config=self.config.to_dict(),
+            metadata={
+                "method": self.config.solver.method,
+                "geometry_name": self.config.geometry.geometry.name,
+                "rate_hz": self.config.loop.rate_hz,
+                "ambiguity": self.config.solver.ambiguity,
+            },
+            rotate_bytes=int(r.rotate_size_mb * 2**20) or None,
+            rotate_seconds=r.rotate_interval_s or None,
+            keep_bytes=int(r.retention_mb * 2**20) or None,
+            keep_files=r.retention_files or None,
+            queue_size=r.queue_size,
+            fd=self.config.bus.fd,
+            bus_channel=self.config.bus.channel,
+        )
+
+    # ------------------------------------------------------------------ encoding
+
+    def _encode(self, state: DaemonState, out: TickOutput) -> list[Any]:
+        cfg = self.config.outputs
+        msgs: list[Any] = []
+        if cfg.pose or cfg.status:
+            sol = out.solution
+            msgs.extend(
+                self.codec.encode_outputs(
+                    pose=out.pose,
+                    valid=out.valid,
+                    flagged=out.continuity,
+                    status=out.status_code,
+                    method=METHOD_CODES.get(sol.method, 0) if sol is not None else 0,
+                    refined=bool(sol.refined) if sol is not None else False,
+                    candidates=len(sol.candidates) if sol is not None else 0,
+                    worst=sol.worst if sol is not None else None,
+                    cost=sol.cost if sol is not None else math.nan,
+                    sample=out.sample,
+                    pose_frames=cfg.pose,
+                    status_frame=cfg.status,
+                )
+            )
+        if cfg.heartbeat and out.now >= state.next_heartbeat:
+            period = 1.0 / cfg.heartbeat_hz
+            state.next_heartbeat = max(state.next_heartbeat + period, out.now) if math.isfinite(state.next_heartbeat) else out.now + period
+            rec = self.recorder.state() if self.recorder is not None else None
+            msgs.append(
+                self.codec.encode_heartbeat(
+                    state=self.health_code(),
+                    recording=bool(rec and rec.get("state") == "recording"),
+                    deadline_misses=state.diag.deadline_misses,
+                    bus_errors=self.bus_failures + self.error_frames,
+                    uptime=out.now - self.started_mono,
+                )
+            )
+        return msgs
+
+    def health_code(self) -> int:
+        """Heartbeat State: 0 running/valid, 1 running/invalid pose, 2 bus down, 3 stopping."""
+        if self._stop:
+            return 3
+        if self.bus is None:
+            return 2
+        last = self.state.last
+        return 0 if last is not None and last.valid else 1
+
+    # ------------------------------------------------------------------ bus handling
+
+    def _open_bus(self, now: float) -> None:
+        try:
+            self.bus = self.bus_factory()
+        except can.CanInterfaceNotImplementedError as exc:
+            raise BusError(f"python-can cannot use this interface: {exc}") from exc
+        except (can.CanError, OSError, BusError, ValueError) as exc:
+            self.bus = None
+            self.bus_state = "down"
+            self.last_bus_error = f"open: {exc}"
+            self._next_open = now + self._backoff
+            log.warning("bus open failed (%s); retrying in %.2g s", exc, self._backoff)
+            self._backoff = min(self._backoff * 2, self.config.bus.reopen_max_s)
+            return
+        self.bus_opens += 1
+        self.bus_state = "active"
+        self._got_frame_since_open = False
+        self._ifindex = self._current_ifindex()
+        self._next_if_check = now + 1.0
+        if self.bus_opens > 1:
+            log.warning("bus reopened (%s)", getattr(self.bus, "channel_info", "?"))
+
+    def _current_ifindex(self) -> int | None:
+        if self.config.bus.interface != "socketcan" and getattr(self.bus, "__class__", type).__name__ != "SocketcanBus":
+            return None
+        chan = getattr(self.bus, "channel", None) or self.config.bus.channel
+        try:
+            return socket.if_nametoindex(str(chan))
+        except OSError:
+            return -1
+
+    def _bus_failed(self, exc: BaseException, now: float) -> None:
+        self.bus_failures += 1
+        self.last_bus_error = str(exc)
+        self.bus_state = "down"
+        log.warning("bus failure (%s); reopening in %.2g s", exc, self._backoff)
+        self._close_bus()
+        self._next_open = now + self._backoff
+        self._backoff = min(self._backoff * 2, self.config.bus.reopen_max_s)
+
+    def _close_bus(self) -> None:
+        b, self.bus = self.bus, None
+        if b is not None:
+            try:
+                b.shutdown()
+            except Exception as exc:  # noqa: BLE001 - a broken bus may fail to close; we are dropping it anyway
+                log.debug("bus shutdown: %s", exc)
+
+    def _check_interface(self, now: float) -> None:
+        """socketcan: the interface deleted or re-created under us leaves the socket deaf; reopen."""
+        self._next_if_check = now + 1.0
+        if self._ifindex is None or self.bus is None:
+            return
+        idx = self._current_ifindex()
+        if idx != self._ifindex:
+            self._bus_failed(OSError(errno_mod.ENODEV, f"interface {self.config.bus.channel} changed (ifindex {self._ifindex} -> {idx})"), now)
+
+    def _on_message(self, msg: can.Message, arrival: float) -> bool:
+        self.frames_received += 1
+        rec = self.recorder
+        if rec is not None:
+            rec.frame_in(msg)
+        if msg.is_error_frame:
+            self.error_frames += 1
+            self._error_state(msg)
+            return False
+        if not self._got_frame_since_open:
+            self._got_frame_since_open = True
+            self._backoff = self.config.bus.reopen_min_s
+        frame = self.codec.decode(msg)
+        if frame is None:
+            return False
+        return ingest(self.state, frame, arrival)
+
+    def _error_state(self, msg: can.Message) -> None:
+        """Bus state from a SocketCAN error frame (linux/can/error.h)."""
+        cid = msg.arbitration_id
+        data = msg.data
+        if cid & 0x40:
+            self.bus_state = "bus_off"
+        elif cid & 0x100:
+            self.bus_state = "active"
+        elif cid & 0x04 and len(data) > 1:
+            d1 = data[1]
+            if d1 & 0x30:
+                self.bus_state = "error_passive"
+            elif d1 & 0x0C:
+                self.bus_state = "error_warning"
+            elif d1 & 0x40:
+                self.bus_state = "active"
+
+    def _receive(self, t_end: float, stop_on_fresh: bool) -> None:
+        """Receive (decode, assemble) until monotonic `t_end`, or a fresh set when asked."""
+        mono = time.monotonic
+        while not self._stop:
+            if stop_on_fresh and self._fresh:
+                return
+            now = mono()
+            rem = t_end - now
+            if rem <= 0:
+                return
+            bus = self.bus
+            if bus is None:
+                if now >= self._next_open:
+                    self._open_bus(now)
+                    continue
+                time.sleep(min(rem, max(0.0, self._next_open - now)))
+                continue
+            if now >= self._next_if_check:
+                self._check_interface(now)
+                continue
+            try:
+                msg = bus.recv(timeout=rem)
+            except (can.CanError, OSError, ValueError) as exc:
+                self._bus_failed(exc, mono())
+                continue
+            if msg is not None and self._on_message(msg, mono()):
+                self._fresh = True
+
+    def _send(self, msgs: tuple[Any, ...]) -> float:
+        bus = self.bus
+        rec = self.recorder
+        if bus is None:
+            return time.time()
+        for m in msgs:
+            try:
+                bus.send(m)
+                self.frames_sent += 1
+            except (can.CanError, OSError) as exc:
+                self.send_errors += 1
+                code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
+                if code in _FATAL_ERRNO:
+                    self._bus_failed(exc, time.monotonic())
+                    break
+                continue
+            if rec is not None:
+                rec.frame_out(m)
+        return time.time()
+
+    # ------------------------------------------------------------------ the loop
+
+    def request_stop(self, reason: str = "requested") -> None:
+        self.stop_reason = self.stop_reason or reason
+        self._stop = True
+
+    def request_rotate(self) -> None:
+        self._rotate = True
+
+    def _install_signals(self) -> None:
+        def on_term(signum: int, frame: Any) -> None:
+            self.request_stop(signal.Signals(signum).name)
+
+        def on_hup(signum: int, frame: Any) -> None:
+            self._rotate = True
+
+        signal.signal(signal.SIGTERM, on_term)
+        signal.signal(signal.SIGINT, on_term)
+        signal.signal(signal.SIGHUP, on_hup)
+
+    def _apply_scheduling(self) -> None:
+        lp = self.config.loop
+        if lp.cpu_affinity:
+            try:
+                os.sched_setaffinity(0, set(lp.cpu_affinity))
+            except OSError as exc:
+                raise HexaposeError(f"loop.cpu_affinity {list(lp.cpu_affinity)}: {exc.strerror}") from exc
+        if lp.sched_priority > 0:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(lp.sched_priority))
+            except (OSError, AttributeError) as exc:
+                raise HexaposeError(f"loop.sched_priority {lp.sched_priority}: cannot set SCHED_FIFO ({exc})") from exc
+
+    def run(self, *, duration: float | None = None, install_signals: bool | None = None) -> int:
+        """Run until SIGTERM/SIGINT, :meth:`request_stop`, or `duration` seconds.  Returns 0."""
+        if install_signals is None:
+            install_signals = threading.current_thread() is threading.main_thread()
+        if install_signals:
+            self._install_signals()
+        self._apply_scheduling()
+        old_switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(old_switch, 0.0005))  # the loop thread gets the GIL back within 0.5 ms
+        try:
+            self._start_services()
+            self._loop(duration)
+        finally:
+            self._shutdown()
+            sys.setswitchinterval(old_switch)
+        return 0
+
+    def _start_services(self) -> None:
+        if self.recorder is not None:
+            self.recorder.start()
+        if self.serve_status:
+            from .status import StatusServer
+
+            self._status_server = StatusServer(self.config.status.socket, self.status_document)
+            self._status_server.start()
+        now = time.monotonic()
+        while self.bus is None and not self._stop:
+            self._open_bus(now)
+            if self.bus is None:
+                self.notifier.status(f"waiting for the bus: {self.last_bus_error}")
+                time.sleep(max(0.0, self._next_open - time.monotonic()))
+                now = time.monotonic()
+
+    def _loop(self, duration: float | None) -> None:
+        mono = time.monotonic
+        T = self.config.loop.period
+        data_trigger = self.config.loop.trigger == "data"
+        state = self.state
+        d = state.diag
+        t0 = mono()
+        t_stop = t0 + duration if duration is not None else math.inf
+        k = 0
+        self._running = True
+        cpu0, wall0 = time.thread_time(), time.perf_counter()
+        self.notifier.ready(self.one_line())
+        self.ready.set()
+        log.info("running: %s", self.config.summary())
+        while not self._stop:
+            slot_start = t0 + k * T
+            slot_end = slot_start + T
+            if slot_start >= t_stop:
+                self.request_stop("duration")
+                break
+            if data_trigger:
+                self._receive(slot_start + 0.8 * T, stop_on_fresh=True)
+            else:
+                self._receive(slot_start, stop_on_fresh=False)
+            if self._stop:
+                break
+            c0 = time.thread_time()
+            now = mono()
+            self._fresh = False
+            state, out = step(state, (), now)
+            t_send = self._send(out.messages)
+            if out.fresh and out.valid and math.isfinite(out.newest_rx):
+                d.latency.push(t_send - out.newest_rx)
+            if self._last_tick_start == self._last_tick_start:  # not NaN
+                d.jitter.push(abs(now - self._last_tick_start - T))
+            self._last_tick_start = now
+            self._record(out, t_send)
+            if self.on_tick is not None:
+                self.on_tick(out, t_send)
+            if self._rotate:
+                self._rotate = False
+                if self.recorder is not None:
+                    self.recorder.rotate()
+                    log.info("SIGHUP: recording rotated")
+            end = mono()
+            d.tick_cpu.push(time.thread_time() - c0)
+            if end > slot_end:
+                d.deadline_misses += 1
+                k_next = int((end - t0) // T)
+                d.skipped_slots += max(0, k_next - k - 1)
+                k = max(k + 1, k_next)
+            else:
+                self.notifier.watchdog(end)
+                k += 1
+            if end >= self._next_status_notify:
+                self._periodic(end)
+            # rest of the slot: keep receiving (frames completing a set now count for the next slot)
+            self._receive(t0 + k * T, stop_on_fresh=False)
+        self.loop_cpu = time.thread_time() - cpu0
+        self.loop_wall = time.perf_counter() - wall0
+        self._slot = k
+        self._running = False
+
+    def _record(self, out: TickOutput, t_send: float) -> None:
+        rec = self.recorder
+        if rec is None:
+            return
+        t_ns = int(t_send * 1e9)
+        latest = self.state.assembler.latest
+        if out.fresh and latest is not None:
+            rec.sample_set(int(latest.newest_rx * 1e9) if math.isfinite(latest.newest_rx) else t_ns, latest.sample, latest.values)
+        rec.solution(t_ns, self.solution_record(out, t_send))
+
+    def solution_record(self, out: TickOutput, t_send: float) -> dict[str, Any]:
+        """The tick's decision as recorded (hexapose.replay's solution topic)."""
+        sol = out.solution
+        rec: dict[str, Any] = {
+            "tick": self.state.diag.ticks,
+            "sample": out.sample,
+            "status": out.status,
+            "status_code": out.status_code,
+            "valid": out.valid,
+            "continuity": out.continuity,
+            "fresh": out.fresh,
+            "pose": out.pose.to_dict() if out.pose is not None else None,
+            "solve_time_s": out.solve_time,
+            "latency_s": (t_send - out.newest_rx) if (out.fresh and math.isfinite(out.newest_rx)) else None,
+            "age_s": out.age if math.isfinite(out.age) else None,
+        }
+        if sol is not None and out.fresh:
+            rec["solution"] = sol.to_dict()
+        return rec
+
+    def _periodic(self, now: float) -> None:
+        """Once a second: systemd STATUS= (when it changed) and a diagnostics record."""
+        self._next_status_notify = now + 1.0
+        line = self.one_line()
+        if line != self._last_status_line:
+            self.notifier.status(line)
+            self._last_status_line = line
+        if self.recorder is not None:
+            self.recorder.diagnostics(time.time_ns(), self.diagnostics())
+
+    def _shutdown(self) -> None:
+        self.notifier.stopping()
+        if self._status_server is not None:
+            self._status_server.close()
+            self._status_server = None
+        if self.recorder is not None:
+            try:
+                self.recorder.close()
+            except Exception as exc:  # noqa: BLE001 - closing must go on to the bus
+                log.error("recorder close: %s", exc)
+        self._close_bus()
+        self.bus_state = "closed"
+        self.notifier.close()
+
+    # ------------------------------------------------------------------ reporting
+
+    def one_line(self) -> str:
+        """The one-line summary (systemd STATUS=, `hexapose demo`)."""
+        d = self.state.diag
+        last = self.state.last
+        st = last.status if last is not None else "starting"
+        lat = d.latency.summary(1e3)
+        lat_s = f"lat p99 {lat['p99']:.2f} ms" if lat["p99"] is not None else "lat -"
+        return (
+            f"{st}{' (continuity)' if last is not None and last.continuity else ''}; bus {self.bus_state}; "
+            f"{d.ticks} ticks, {d.deadline_misses} misses, {d.stale_ticks} stale; {lat_s}"
+        )
+
+    def diagnostics(self) -> dict[str, Any]:
+        """Every diagnostic (counters, windows in ms), JSON-able."""
+        d = self.state.diag
+        a = self.state.assembler
+        accepted = _snapshot(getattr(self.codec, "accepted", Counter()))
+        rejects = _snapshot(getattr(self.codec, "rejects", Counter()))
+        rej_by_id: dict[str, dict[str, int]] = {}
+        for key, n in rejects.items():
+            if isinstance(key, tuple) and len(key) == 2:
+                aid, reason = key
+            else:
+                aid, reason = "?", str(key)
+            rej_by_id.setdefault(_hexid(aid), {})[str(reason)] = n
+        uptime = time.monotonic() - self.started_mono
+        return {
+            "ticks": d.ticks,
+            "solves": d.solves,
+            "valid_ticks": d.valid_ticks,
+            "continuity_ticks": d.continuity_ticks,
+            "stale_ticks": d.stale_ticks,
+            "no_data_ticks": d.no_data_ticks,
+            "deadline_misses": d.deadline_misses,
+            "skipped_slots": d.skipped_slots,
+            "status_counts": dict(d.status_counts),
+            "measurement_errors": d.measurement_errors,
+            "solver_errors": d.solver_errors,
+            "rate_hz": self.config.loop.rate_hz,
+            "rate_achieved_hz": d.ticks / uptime if uptime > 0 else 0.0,
+            "frames": {
+                "received": self.frames_received,
+                "sent": self.frames_sent,
+                "send_errors": self.send_errors,
+                "accepted_by_id": {_hexid(k): v for k, v in accepted.items()},
+                "rejected_by_id": rej_by_id,
+                "rejected": sum(rejects.values()),
+                "late": a.late,
+            },
+            "sample_sets": {"coherent": a.completed, "abandoned": a.abandoned, "resyncs": a.resyncs, "pending": len(a.pending)},
+            "bus": {
+                "state": self.bus_state,
+                "error_frames": self.error_frames,
+                "failures": self.bus_failures,
+                "opens": self.bus_opens,
+                "last_error": self.last_bus_error,
+                "channel_info": getattr(self.bus, "channel_info", None),
+            },
+            "latency_ms": d.latency.summary(1e3),
+            "solve_time_ms": d.solve_time.summary(1e3),
+            "jitter_ms": d.jitter.summary(1e3),
+            "tick_cpu_ms": d.tick_cpu.summary(1e3),
+            "watchdog": {"interval_s": self.notifier.watchdog_interval, "sent": self.notifier.sent, "failures": self.notifier.failures},
+        }
+
+    def status_document(self) -> dict[str, Any]:
+        """The status socket's JSON document."""
+        last = self.state.last
+        rec = self.recorder.state() if self.recorder is not None else {"state": "off"}
+        return {
+            "hexapose": _version(),
+            "pid": os.getpid(),
+            "running": self._running,
+            "started": self.started_wall,
+            "uptime_s": time.monotonic() - self.started_mono,
+            "config": self.config.to_dict(),
+            "summary": self.one_line(),
+            "valid": bool(last is not None and last.valid),
+            "last": last.to_dict() if last is not None else None,
+            "diagnostics": self.diagnostics(),
+            "recorder": rec,
+        }
+
+
+def _hexid(x: Any) -> str:
+    return f"0x{x:03X}" if isinstance(x, int) else str(x)
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("hexapose")
+    except Exception:  # pragma: no cover
+        return "unknown"
+
+
+__all__ = ["Daemon", "STATUS_CODES"]

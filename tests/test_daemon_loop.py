@@ -1,0 +1,249 @@
+"""The daemon's pure core: coherent sample sets, stale/no_data, ambiguity policy, caching.
+
+No bus and no clock: frames and times are invented; the solver is a stand-in
+where the test is about the loop's decisions, not about solving.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from hexapose.daemon.config import config_from_dict
+from hexapose.daemon.loop import Assembler, DaemonState, required_names, step
+from hexapose.solvers import Geometry, Pose, Solution, Status
+from hexapose.solvers.ik import inverse_kinematics
+
+
+@dataclass(frozen=True)
+class Frame:
+    sample: int
+    values: dict[str, float]
+    timestamp: float = 0.0
+    arbitration_id: int = 0x100
+
+
+def cfg(**sections: Any):  # type: ignore[no-untyped-def]
+    data: dict[str, Any] = {"bus": {"interface": "virtual"}, "geometry": {"example": "general-6-6"}}
+    data.update(sections)
+    return config_from_dict(data, source="test")
+
+
+REQ = ("a", "b", "c")
+
+
+def test_set_completes_only_with_every_required_name() -> None:
+    a = Assembler(REQ, 256)
+    assert not a.add(Frame(5, {"a": 1.0}), 0.0)
+    assert not a.add(Frame(5, {"b": 2.0}), 0.001)
+    assert a.latest is None
+    assert a.add(Frame(5, {"c": 3.0, "extra": 9.0}), 0.002)
+    assert a.latest is not None and a.latest.sample == 5
+    assert dict(a.latest.values) == {"a": 1.0, "b": 2.0, "c": 3.0, "extra": 9.0}
+    assert a.latest.completed == 0.002 and a.completed == 1
+
+
+def test_older_instant_never_mixes_with_newer() -> None:
+    a = Assembler(REQ, 256)
+    # sample 7 starts, then sample 8 arrives complete before 7 finishes
+    a.add(Frame(7, {"a": 70.0, "b": 71.0}), 0.0)
+    for n in REQ:
+        a.add(Frame(8, {n: 80.0}), 0.001)
+    assert a.latest is not None and a.latest.sample == 8
+    assert 7 not in a.pending and a.abandoned == 1
+    # the late remainder of sample 7 is dropped, never merged into 8 or completing 7
+    assert not a.add(Frame(7, {"c": 72.0}), 0.002)
+    assert a.late == 1 and a.latest.sample == 8
+    assert set(a.latest.values.values()) == {80.0}
+
+
+def test_interleaved_instants_complete_independently() -> None:
+    a = Assembler(REQ, 256)
+    a.add(Frame(1, {"a": 1}), 0)
+    a.add(Frame(2, {"a": 2}), 0)
+    a.add(Frame(1, {"b": 1}), 0)
+    a.add(Frame(2, {"b": 2}), 0)
+    assert a.add(Frame(1, {"c": 1}), 0) and a.latest.sample == 1  # type: ignore[union-attr]
+    assert a.add(Frame(2, {"c": 2}), 0) and a.latest.sample == 2  # type: ignore[union-attr]
+    assert set(a.latest.values.values()) == {2}  # type: ignore[union-attr]
+
+
+def test_counter_wraps() -> None:
+    a = Assembler(REQ, 256)
+    for s in (254, 255, 0, 1):
+        done = [a.add(Frame(s, {n: float(s)}), 0.0) for n in REQ]
+        assert done == [False, False, True], s
+        assert a.latest.sample == s  # type: ignore[union-attr]
+    assert a.newer(0, 255) and not a.newer(255, 0) and not a.newer(1, 1)
+    assert not a.add(Frame(255, {"a": 0.0}), 0.0)  # 255 is older than 1 after the wrap
+    assert a.late == 1
+
+
+def test_resync_after_a_long_gap_accepts_any_counter() -> None:
+    a = Assembler(REQ, 256, resync_after=0.1)
+    for n in REQ:
+        a.add(Frame(100, {n: 1.0}), 0.0)
+    # a sensor restart: counters begin again at 0 (which looks "older" than 100 half the time)
+    assert not a.add(Frame(50, {"a": 1.0}), 0.05)  # within the gap: late
+    for n in REQ:
+        a.add(Frame(50, {n: 2.0}), 1.0)
+    assert a.latest.sample == 50 and a.resyncs == 1  # type: ignore[union-attr]
+
+
+def test_required_names_follow_geometry_and_legs() -> None:
+    g = Geometry.example("general-6-6")
+    names = required_names(g)
+    assert names[:6] == ("L1", "L2", "L3", "L4", "L5", "L6")
+    enc = {f"{e}_{leg}" for leg, es in g.encoders.items() for e in es}
+    assert set(names[6:]) == enc
+    first = sorted(g.encoders)[0]
+    assert set(required_names(g, [first])[6:]) == {f"{e}_{first}" for e in g.encoders[first]}
+    p9 = Geometry.example("planar-9-leg")
+    assert {"L7", "L8", "L9"} <= set(required_names(p9))
+
+
+# ----------------------------------------------------------------------------- step
+
+
+@dataclass
+class FakeSolve:
+    """Returns a fixed Solution and records the calls (prior included)."""
+
+    solution: Solution
+    calls: list[dict[str, Any]] = field(default_factory=list)
+
+    def __call__(self, geometry: Any, measurement: Any, method: str, prior: Any = None, **kw: Any) -> Solution:
+        self.calls.append({"measurement": measurement, "method": method, "prior": prior, **kw})
+        return self.solution
+
+
+def home_frames(g: Geometry, sample: int, pose: Pose | None = None) -> list[Frame]:
+    pose = pose or Pose(g.home_position, g.home_quaternion)
+    m = inverse_kinematics(g, pose)
+    vals = {f"L{i + 1}": x for i, x in enumerate(m.lengths)}
+    for leg, (t1, t2) in m.angles.items():
+        vals[f"t1_{leg}"] = t1
+        if t2 is not None:
+            vals[f"t2_{leg}"] = t2
+    for j, x in enumerate(m.passive):
+        vals[f"L{7 + j}"] = x
+    return [Frame(sample, {k: v}, timestamp=100.0 + sample) for k, v in vals.items()]
+
+
+def make_state(solution: Solution, **sections: Any) -> tuple[DaemonState, FakeSolve]:
+    fake = FakeSolve(solution)
+    return DaemonState.from_config(cfg(**sections), solve=fake), fake
+
+
+def test_no_data_then_solve_then_cache_then_stale() -> None:
+    c = cfg()
+    g = c.geometry.geometry
+    home = Pose(g.home_position, g.home_quaternion)
+    st, fake = make_state(Solution(pose=home, status=Status.UNIQUE, method="four_angles"))
+    _, out = step(st, [], now=0.0)
+    assert out.status == "no_data" and not out.valid and out.pose is None
+    _, out = step(st, [(f, 0.010) for f in home_frames(g, 1)], now=0.0105)
+    assert out.status == "unique" and out.valid and out.fresh and out.pose is home
+    assert len(fake.calls) == 1 and fake.calls[0]["prior"] is None
+    assert out.newest_rx == 101.0
+    # the same set again within max age: published from the cache, not solved again
+    _, out = step(st, [], now=0.0115)
+    assert out.valid and not out.fresh and len(fake.calls) == 1
+    # older than max age (1.5 periods = 3 ms): stale, not valid
+    _, out = step(st, [], now=0.010 + 0.0031)
+    assert out.status == "stale" and not out.valid and out.pose is None
+    assert st.diag.stale_ticks == 1 and st.diag.no_data_ticks == 1
+    # a new set: solved with the previous valid pose as prior
+    _, out = step(st, [(f, 0.020) for f in home_frames(g, 2)], now=0.0201)
+    assert out.valid and fake.calls[-1]["prior"] is home
+
+
+def test_stale_within_two_ticks_when_frames_stop() -> None:
+    c = cfg()
+    g = c.geometry.geometry
+    T = c.loop.period
+    st, _ = make_state(Solution(pose=Pose(g.home_position, g.home_quaternion), status=Status.UNIQUE, method="x"))
+    step(st, [(f, 0.0) for f in home_frames(g, 1)], now=0.0)
+    statuses = [step(st, [], now=k * T + 0.8 * T)[1].status for k in (1, 2)]
+    assert statuses[-1] == "stale"
+
+
+@pytest.mark.parametrize("status", [Status.DEGENERATE, Status.INCONSISTENT, Status.NO_SOLUTION])
+def test_non_unique_is_never_valid(status: Status) -> None:
+    c = cfg()
+    g = c.geometry.geometry
+    home = Pose(g.home_position, g.home_quaternion)
+    st, _ = make_state(Solution(pose=home, status=status, method="x", worst="t1_1"))
+    _, out = step(st, [(f, 0.0) for f in home_frames(g, 1)], now=0.0)
+    assert out.status == status.value and not out.valid and out.pose is None
+    assert out.to_dict()["worst"] == "t1_1"
+
+
+def _ambiguous(home: Pose, offset: float) -> Solution:
+    near = Pose(home.position + [0.0005, 0, 0], home.quaternion)
+    far = Pose(home.position + [offset, 0, 0], home.quaternion)
+    return Solution(pose=far, status=Status.AMBIGUOUS, method="x", candidates=(far, near))
+
+
+@pytest.mark.parametrize("policy, far, expect_valid", [("continuity", 0.05, True), ("reject", 0.05, False), ("continuity", 0.001, False)])
+def test_ambiguity_policy(policy: str, far: float, expect_valid: bool) -> None:
+    c = cfg(solver={"ambiguity": policy})
+    g = c.geometry.geometry
+    home = Pose(g.home_position, g.home_quaternion)
+    fake = FakeSolve(Solution(pose=home, status=Status.UNIQUE, method="x"))
+    st = DaemonState.from_config(c, solve=fake)
+    _, out = step(st, [(f, 0.0) for f in home_frames(g, 1)], now=0.0)
+    assert out.valid
+    fake.solution = _ambiguous(home, far)
+    _, out = step(st, [(f, 0.002) for f in home_frames(g, 2)], now=0.002)
+    assert out.status == "ambiguous"
+    assert out.valid is expect_valid and out.continuity is expect_valid
+    if expect_valid:
+        assert out.pose is not None and out.pose.distance(home)[0] == pytest.approx(0.0005)
+    else:
+        assert out.pose is None
+
+
+def test_ambiguous_without_a_recent_previous_pose_is_invalid() -> None:
+    c = cfg()
+    g = c.geometry.geometry
+    home = Pose(g.home_position, g.home_quaternion)
+    st, fake = make_state(Solution(pose=home, status=Status.UNIQUE, method="x"))
+    step(st, [(f, 0.0) for f in home_frames(g, 1)], now=0.0)
+    fake.solution = _ambiguous(home, 0.05)
+    _, out = step(st, [(f, 1.0) for f in home_frames(g, 2)], now=1.0)  # previous valid pose is 1 s old
+    assert out.status == "ambiguous" and not out.valid
+
+
+def test_bad_measurement_and_solver_exception_are_counted_not_raised() -> None:
+    c = cfg()
+    g = c.geometry.geometry
+    st, fake = make_state(Solution(pose=None, status=Status.NO_SOLUTION, method="x"))
+    frames = home_frames(g, 1)
+    bad = [dataclasses.replace(f, values={k: -1.0 for k in f.values}) if "L1" in f.values else f for f in frames]
+    _, out = step(st, [(f, 0.0) for f in bad], now=0.0)
+    assert out.status == "no_solution" and not out.valid and st.diag.measurement_errors == 1
+
+    def boom(*a: Any, **k: Any) -> Solution:
+        raise RuntimeError("solver bug")
+
+    st.solve = boom
+    _, out = step(st, [(f, 0.002) for f in home_frames(g, 2)], now=0.002)
+    assert out.status == "no_solution" and st.diag.solver_errors == 1
+
+
+def test_measurement_built_from_names(tmp_path: Path) -> None:
+    c = cfg()
+    g = c.geometry.geometry
+    st, fake = make_state(Solution(pose=None, status=Status.NO_SOLUTION, method="x"))
+    step(st, [(f, 0.0) for f in home_frames(g, 3)], now=0.0)
+    m = fake.calls[0]["measurement"]
+    ref = inverse_kinematics(g, Pose(g.home_position, g.home_quaternion))
+    assert m.lengths == pytest.approx(ref.lengths)
+    assert set(m.angles) == set(g.encoders)
+    for leg in m.angles:
+        assert m.angles[leg][0] == pytest.approx(ref.angles[leg][0])
