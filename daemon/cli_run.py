@@ -26,6 +26,9 @@ def _do_run(args: argparse.Namespace) -> int:
         print(json.dumps(config.to_dict(), indent=2))
         return 0
     logging.basicConfig(level=args.log_level, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+    import faulthandler
+
+    faulthandler.enable()  # a watchdog SIGABRT (or a crash) leaves every thread's traceback on stderr
     from .run import Daemon
 
     daemon = Daemon(config)

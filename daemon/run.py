@@ -31,7 +31,7 @@ import socket
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from typing import Any, Callable
 
 import can
@@ -45,6 +45,11 @@ from .notify import Notifier
 log = logging.getLogger("hexapose.daemon")
 
 BusFactory = Callable[[], can.BusABC]
+
+PHASE_TARGET = 0.25
+"""trigger "data": where in its slot (fraction of T) a sample set should complete."""
+PHASE_GAIN = 0.1
+"""Fraction of the phase error corrected per tick (the correction is also capped at 5 % of T)."""
 
 _FATAL_ERRNO = {errno_mod.ENETDOWN, errno_mod.ENODEV, errno_mod.ENXIO, errno_mod.EBADF, errno_mod.ENOTCONN, errno_mod.EPIPE}
 
@@ -95,7 +100,7 @@ class Daemon:
         self.notifier = notifier if notifier is not None else Notifier()
         self.serve_status = config.status.enabled if serve_status is None else serve_status
         self.on_tick = on_tick
-        modulo = int(getattr(codec, "counter_modulo", 256))
+        modulo = int(getattr(codec, "sample_modulus", 256))
         self.state = DaemonState.from_config(config, modulo=modulo, solve=solve, encode=self._encode)
         self.recorder = self._make_recorder() if recorder == "config" else recorder
         self.bus: can.BusABC | None = None
@@ -110,6 +115,7 @@ class Daemon:
         self.send_errors = 0
         self.bus_state = "closed"
         self.last_bus_error: str | None = None
+        self.bus_error_log: deque[tuple[float, str]] = deque(maxlen=8)
         self._backoff = config.bus.reopen_min_s
         self._next_open = 0.0
         self._ifindex: int | None = None
@@ -134,10 +140,12 @@ class Daemon:
     # ------------------------------------------------------------------ construction helpers
 
     def _default_bus_factory(self) -> can.BusABC:
-        from .bus import open_bus
-
         b = self.config.bus
-        return open_bus(
+        try:
+            from .bus import open_bus
+        except ImportError:  # the bus helper's module not installed: python-can directly, same conventions
+            return can.Bus(**b.python_can_config(), can_filters=self.can_filters())
+        return open_bus(  # type: ignore[no-any-return]
             interface=b.interface,
             channel=b.channel,
             bitrate=b.bitrate,
@@ -194,49 +202,51 @@ class Daemon:
     # ------------------------------------------------------------------ encoding
 
     def _encode(self, state: DaemonState, out: TickOutput) -> list[Any]:
+        """Pose + status frames of one tick (``[outputs]``), and the heartbeat when due."""
         cfg = self.config.outputs
         msgs: list[Any] = []
         if cfg.pose or cfg.status:
             sol = out.solution
-            msgs.extend(
-                self.codec.encode_outputs(
-                    pose=out.pose,
-                    valid=out.valid,
-                    flagged=out.continuity,
-                    status=out.status_code,
-                    method=METHOD_CODES.get(sol.method, 0) if sol is not None else 0,
-                    refined=bool(sol.refined) if sol is not None else False,
-                    candidates=len(sol.candidates) if sol is not None else 0,
-                    worst=sol.worst if sol is not None else None,
-                    cost=sol.cost if sol is not None else math.nan,
-                    sample=out.sample,
-                    pose_frames=cfg.pose,
-                    status_frame=cfg.status,
-                )
+            frames = self.codec.encode_outputs(
+                out.pose,
+                valid=out.valid,
+                status=out.status,
+                method=sol.method if sol is not None and sol.method in METHOD_CODES else None,
+                candidates=len(sol.candidates) if sol is not None else 0,
+                cost=sol.cost if sol is not None else math.nan,
+                worst=sol.worst if sol is not None else None,
+                input_sample=out.sample or 0,
+                flagged=out.continuity,
+                refined=bool(sol.refined) if sol is not None else False,
             )
+            if not (cfg.pose and cfg.status):
+                status_id = self.codec.status_message.frame_id
+                frames = [m for m in frames if (m.arbitration_id == status_id) == cfg.status]
+            msgs.extend(frames)
         if cfg.heartbeat and out.now >= state.next_heartbeat:
             period = 1.0 / cfg.heartbeat_hz
-            state.next_heartbeat = max(state.next_heartbeat + period, out.now) if math.isfinite(state.next_heartbeat) else out.now + period
+            state.next_heartbeat = state.next_heartbeat + period if out.now - state.next_heartbeat < period else out.now + period
             rec = self.recorder.state() if self.recorder is not None else None
             msgs.append(
                 self.codec.encode_heartbeat(
-                    state=self.health_code(),
-                    recording=bool(rec and rec.get("state") == "recording"),
+                    state=self.health(),
+                    uptime_s=out.now - self.started_mono,
                     deadline_misses=state.diag.deadline_misses,
-                    bus_errors=self.bus_failures + self.error_frames,
-                    uptime=out.now - self.started_mono,
+                    rejected_frames=sum(_snapshot(self.codec.rejects).values()),
+                    recording_active=bool(rec and rec.get("state") == "recording"),
+                    recording_error=bool(rec and rec.get("state") == "error"),
                 )
             )
         return msgs
 
-    def health_code(self) -> int:
-        """Heartbeat State: 0 running/valid, 1 running/invalid pose, 2 bus down, 3 stopping."""
+    def health(self) -> str:
+        """Heartbeat State: running (valid pose), degraded (invalid pose / bus trouble), stopping."""
         if self._stop:
-            return 3
-        if self.bus is None:
-            return 2
+            return "stopping"
         last = self.state.last
-        return 0 if last is not None and last.valid else 1
+        if self.bus is None or last is None or not last.valid:
+            return "degraded"
+        return "running"
 
     # ------------------------------------------------------------------ bus handling
 
@@ -249,12 +259,16 @@ class Daemon:
             self.bus = None
             self.bus_state = "down"
             self.last_bus_error = f"open: {exc}"
+            self.bus_error_log.append((time.time(), self.last_bus_error))
             self._next_open = now + self._backoff
             log.warning("bus open failed (%s); retrying in %.2g s", exc, self._backoff)
             self._backoff = min(self._backoff * 2, self.config.bus.reopen_max_s)
             return
         self.bus_opens += 1
         self.bus_state = "active"
+        reset = getattr(self.codec, "reset_counters", None)
+        if reset is not None:
+            reset()  # a reopened bus: the per-identifier counter continuity starts again
         self._got_frame_since_open = False
         self._ifindex = self._current_ifindex()
         self._next_if_check = now + 1.0
@@ -273,6 +287,7 @@ class Daemon:
     def _bus_failed(self, exc: BaseException, now: float) -> None:
         self.bus_failures += 1
         self.last_bus_error = str(exc)
+        self.bus_error_log.append((time.time(), self.last_bus_error))
         self.bus_state = "down"
         log.warning("bus failure (%s); reopening in %.2g s", exc, self._backoff)
         self._close_bus()
@@ -480,6 +495,14 @@ class Daemon:
             if self._last_tick_start == self._last_tick_start:  # not NaN
                 d.jitter.push(abs(now - self._last_tick_start - T))
             self._last_tick_start = now
+            if data_trigger and out.fresh:
+                # Phase lock: keep the sensor sets completing ~1/4 into the slot, so that
+                # one set falls in each slot and its tick runs right away.  Bounded
+                # correction (<= 5 % of T per tick): the deadlines stay absolute.
+                latest = state.assembler.latest
+                if latest is not None:
+                    err = (latest.completed - slot_start) / T - PHASE_TARGET
+                    t0 += PHASE_GAIN * max(-0.5, min(0.5, err)) * T
             self._record(out, t_send)
             if self.on_tick is not None:
                 self.on_tick(out, t_send)
@@ -610,6 +633,8 @@ class Daemon:
                 "accepted_by_id": {_hexid(k): v for k, v in accepted.items()},
                 "rejected_by_id": rej_by_id,
                 "rejected": sum(rejects.values()),
+                "events": {f"{_hexid(k[0])}:{k[1]}": n for k, n in _snapshot(getattr(self.codec, "events", Counter())).items()},
+                "encode_errors": {f"{k[0]}.{k[1]}": n for k, n in _snapshot(getattr(self.codec, "encode_errors", Counter())).items()},
                 "late": a.late,
             },
             "sample_sets": {"coherent": a.completed, "abandoned": a.abandoned, "resyncs": a.resyncs, "pending": len(a.pending)},
@@ -619,6 +644,7 @@ class Daemon:
                 "failures": self.bus_failures,
                 "opens": self.bus_opens,
                 "last_error": self.last_bus_error,
+                "recent_errors": [{"time": t, "error": e} for t, e in list(self.bus_error_log)],
                 "channel_info": getattr(self.bus, "channel_info", None),
             },
             "latency_ms": d.latency.summary(1e3),

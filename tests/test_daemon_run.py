@@ -1,0 +1,208 @@
+"""The running daemon on python-can's virtual bus: notify, status socket, stale/recovery,
+bus failures and reopen, published frames.  The solver is a stand-in that returns the
+pose the sensors were made from (what the loop does with it is under test here; the
+real solver is exercised in test_daemon_integration.py)."""
+
+from __future__ import annotations
+
+import os
+import socket
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+import pytest
+
+from daemon_support import DaemonThread, Sensors, channel_name, make_config
+from hexapose.daemon import cli
+from hexapose.daemon.codec import Codec, PoseAssembler
+from hexapose.daemon.notify import Notifier
+from hexapose.solvers import Pose, Solution, Status
+
+
+def home_solver(pose: Pose):  # type: ignore[no-untyped-def]
+    def solve(geometry: Any, measurement: Any, method: str, prior: Any = None, **kw: Any) -> Solution:
+        return Solution(pose=pose, status=Status.UNIQUE, method="four_angles", refined=True, cost=0.5)
+
+    return solve
+
+
+@pytest.fixture
+def short_dir():  # type: ignore[no-untyped-def]
+    d = tempfile.mkdtemp(prefix="hxd", dir="/tmp")
+    yield Path(d)
+    for p in sorted(Path(d).rglob("*"), reverse=True):
+        p.unlink() if not p.is_dir() else p.rmdir()
+    os.rmdir(d)
+
+
+def test_notify_status_socket_and_exit_codes(short_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ch = channel_name()
+    sock = str(short_dir / "hexapose.sock")
+    cfg = make_config(ch, socket=sock)
+    g = cfg.geometry.geometry
+    home = Pose(g.home_position, g.home_quaternion)
+    nsock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    nsock.bind(str(short_dir / "notify"))
+    nsock.settimeout(5)
+    notifier = Notifier(environ={"NOTIFY_SOCKET": str(short_dir / "notify"), "WATCHDOG_USEC": "100000"})
+    sensors = Sensors(g, ch)
+    sensors.start()
+    try:
+        with DaemonThread(cfg, solve=home_solver(home), notifier=notifier) as dt:
+            first = nsock.recv(4096).decode()
+            assert first.startswith("READY=1\nSTATUS=")
+            dt.wait_for(lambda t: len(t) > 50 and t[-1].valid)
+            seen: set[str] = set()
+            end = time.monotonic() + 5
+            while "WATCHDOG=1" not in seen and time.monotonic() < end:
+                seen.add(nsock.recv(4096).decode())
+            assert "WATCHDOG=1" in seen
+            # a loaded machine can make the pose stale for an instant: ask until it is valid
+            assert _until_code(["status", "--socket", sock], 0)
+            out = capsys.readouterr().out
+            assert "VALID" in out and "four_angles" in out
+            sensors.pause()
+            dt.wait_for(lambda t: t[-1].status == "stale")
+            assert cli.main(["status", "--socket", sock, "--json"]) == 2
+            capsys.readouterr()
+            sensors.resume()
+            dt.wait_for(lambda t: t[-1].valid)
+        msgs = []
+        nsock.settimeout(0.5)
+        try:
+            while True:
+                msgs.append(nsock.recv(4096).decode())
+        except TimeoutError:
+            pass
+        assert "STOPPING=1" in msgs
+        assert not Path(sock).exists()
+        assert cli.main(["status", "--socket", sock]) == 3
+    finally:
+        sensors.stop()
+        nsock.close()
+
+
+def _until_code(argv: list[str], code: int, timeout: float = 10.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cli.main(argv) == code:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_stale_within_two_ticks_and_recovery() -> None:
+    ch = channel_name()
+    cfg = make_config(ch)
+    g = cfg.geometry.geometry
+    home = Pose(g.home_position, g.home_quaternion)
+    sensors = Sensors(g, ch)
+    sensors.start()
+    try:
+        with DaemonThread(cfg, solve=home_solver(home)) as dt:
+            dt.wait_for(lambda t: sum(x.valid for x in t) > 100)
+            sensors.pause()
+            ticks = dt.wait_for(lambda t: t[-1].status == "stale")
+            last_fresh = max(i for i, x in enumerate(ticks) if x.fresh)
+            first_stale = next(i for i, x in enumerate(ticks) if i > last_fresh and x.status == "stale")
+            assert first_stale - last_fresh <= 2
+            assert all(x.valid for x in ticks[last_fresh:first_stale])
+            n = len(dt.snapshot())
+            sensors.resume()
+            after = dt.wait_for(lambda t: len(t) > n and t[-1].valid and t[-1].fresh)
+            assert all(not x.valid for x in after[first_stale:n])  # nothing valid while stale
+    finally:
+        sensors.stop()
+
+
+def test_published_frames_decode_to_the_pose() -> None:
+    ch = channel_name()
+    cfg = make_config(ch, outputs={"heartbeat_hz": 50.0})
+    g = cfg.geometry.geometry
+    pose = Pose(g.home_position + [0.01, -0.02, 0.005], g.home_quaternion)
+    consumer = can.Bus(interface="virtual", channel=ch)
+    codec = Codec.from_dbc()
+    pa = PoseAssembler(codec)
+    sensors = Sensors(g, ch, pose=pose)
+    sensors.start()
+    try:
+        with DaemonThread(cfg, solve=home_solver(pose)) as dt:
+            dt.wait_for(lambda t: sum(x.valid for x in t) > 20)
+            reports = []
+            heartbeats = 0
+            end = time.monotonic() + 5
+            while len(reports) < 20 and time.monotonic() < end:
+                m = consumer.recv(0.1)
+                if m is None:
+                    continue
+                if m.arbitration_id == codec.heartbeat_message.frame_id:
+                    heartbeats += 1
+                r = pa.feed(m)
+                if r is not None and r.valid:
+                    reports.append(r)
+        assert len(reports) >= 20
+        for r in reports:
+            assert r.status == "unique" and r.method == "four_angles" and r.refined
+            assert r.position is not None and max(abs(a - b) for a, b in zip(r.position, pose.position)) <= 0.5e-6
+        assert heartbeats >= 1
+    finally:
+        sensors.stop()
+        consumer.shutdown()
+
+
+class FlakyBus:
+    """Wraps a virtual bus; recv raises (as socketcan does when the interface goes down) when armed."""
+
+    def __init__(self, channel: str, fail: threading.Event):
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.fail = fail
+        self.channel_info = "flaky"
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self.fail.is_set():
+            self.fail.clear()
+            raise can.CanOperationError("Failed to receive: Network is down", 100)
+        return self.bus.recv(timeout)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.bus.send(msg)
+
+    def shutdown(self) -> None:
+        self.bus.shutdown()
+
+
+def test_bus_failure_reopens_with_backoff_and_resumes() -> None:
+    ch = channel_name()
+    cfg = make_config(ch, bus={"reopen_min_s": 0.01, "reopen_max_s": 0.05})
+    g = cfg.geometry.geometry
+    home = Pose(g.home_position, g.home_quaternion)
+    fail = threading.Event()
+    opens = {"n": 0}
+
+    def factory() -> Any:
+        opens["n"] += 1
+        if opens["n"] in (1, 3, 4):  # refuse the first open and two reopens
+            raise can.CanInitializationError("No such device")
+        return FlakyBus(ch, fail)
+
+    sensors = Sensors(g, ch)
+    sensors.start()
+    try:
+        with DaemonThread(cfg, solve=home_solver(home), bus_factory=factory) as dt:
+            dt.wait_for(lambda t: sum(x.valid for x in t) > 50)
+            n = len(dt.snapshot())
+            fail.set()
+            dt.wait_for(lambda t: len(t) > n and not t[-1].valid)
+            after = dt.wait_for(lambda t: len(t) > n + 5 and t[-1].valid and t[-1].fresh)
+            assert any(x.status == "stale" for x in after[n:])
+            d = dt.daemon.diagnostics()
+            assert d["bus"]["failures"] == 1 and d["bus"]["opens"] == 2 and opens["n"] == 5
+            errors = [e["error"] for e in d["bus"]["recent_errors"]]
+            assert sum("Network is down" in e for e in errors) == 1 and sum("No such device" in e for e in errors) == 3
+            assert d["bus"]["state"] == "active"
+    finally:
+        sensors.stop()
