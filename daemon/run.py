@@ -6,7 +6,9 @@ deadlines: no drift).  In each slot the loop receives frames (decoding and
 assembling them as they arrive) and runs exactly one tick:
 
 - trigger "data" (default): as soon as a newer coherent sample set is
-  complete, else at 80 % of the slot (so that the tick still ends in its slot);
+  complete, else at 60 % of the slot (so that the tick still ends in its slot).
+  The slot phase is locked to the sensors (sets complete ~1/4 into a slot,
+  corrected by at most 5 % of T per tick), so each set is solved right away;
 - trigger "deadline": at the start of the slot.
 
 A tick that ends after its slot's end is a deadline miss; the schedule then
@@ -46,6 +48,8 @@ log = logging.getLogger("hexapose.daemon")
 
 BusFactory = Callable[[], can.BusABC]
 
+DATA_CUTOFF = 0.6
+"""trigger "data": a slot without a new coherent set ticks at this fraction of T (stale check)."""
 PHASE_TARGET = 0.25
 """trigger "data": where in its slot (fraction of T) a sample set should complete."""
 PHASE_GAIN = 0.1
@@ -345,16 +349,20 @@ class Daemon:
             elif d1 & 0x40:
                 self.bus_state = "active"
 
-    def _receive(self, t_end: float, stop_on_fresh: bool) -> None:
-        """Receive (decode, assemble) until monotonic `t_end`, or a fresh set when asked."""
+    def _receive(self, t_end: float, stop_on_fresh: bool, not_before: float = -math.inf) -> None:
+        """Receive (decode, assemble) until monotonic `t_end`; with `stop_on_fresh`, return as
+        soon as a newer coherent set is complete, but not before `not_before`."""
         mono = time.monotonic
         while not self._stop:
-            if stop_on_fresh and self._fresh:
-                return
             now = mono()
-            rem = t_end - now
-            if rem <= 0:
-                return
+            if stop_on_fresh and self._fresh:
+                if now >= not_before:
+                    return
+                rem = not_before - now
+            else:
+                rem = t_end - now
+                if rem <= 0:
+                    return
             bus = self.bus
             if bus is None:
                 if now >= self._next_open:
@@ -480,7 +488,7 @@ class Daemon:
                 self.request_stop("duration")
                 break
             if data_trigger:
-                self._receive(slot_start + 0.8 * T, stop_on_fresh=True)
+                self._receive(slot_start + DATA_CUTOFF * T, stop_on_fresh=True, not_before=slot_start)
             else:
                 self._receive(slot_start, stop_on_fresh=False)
             if self._stop:
@@ -523,8 +531,8 @@ class Daemon:
                 k += 1
             if end >= self._next_status_notify:
                 self._periodic(end)
-            # rest of the slot: keep receiving (frames completing a set now count for the next slot)
-            self._receive(t0 + k * T, stop_on_fresh=False)
+            # The next slot's receive starts now: frames completing a set before that slot
+            # begins count for it (one tick per slot).
         self.loop_cpu = time.thread_time() - cpu0
         self.loop_wall = time.perf_counter() - wall0
         self._slot = k

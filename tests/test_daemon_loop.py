@@ -168,7 +168,7 @@ def test_stale_within_two_ticks_when_frames_stop() -> None:
     T = c.loop.period
     st, _ = make_state(Solution(pose=Pose(g.home_position, g.home_quaternion), status=Status.UNIQUE, method="x"))
     step(st, [(f, 0.0) for f in home_frames(g, 1)], now=0.0)
-    statuses = [step(st, [], now=k * T + 0.8 * T)[1].status for k in (1, 2)]
+    statuses = [step(st, [], now=k * T + 0.6 * T)[1].status for k in (1, 2)]
     assert statuses[-1] == "stale"
 
 
