@@ -459,6 +459,11 @@ class Daemon:
 
             self._status_server = StatusServer(self.config.status.socket, self.status_document)
             self._status_server.start()
+        if self.bus_factory == self._default_bus_factory:
+            from .bus import bus_config
+
+            b = self.config.bus
+            bus_config(b.interface, b.channel, b.bitrate, b.fd, **dict(b.options))  # a config error is fatal, not retried
         now = time.monotonic()
         while self.bus is None and not self._stop:
             self._open_bus(now)
