@@ -363,7 +363,8 @@ class Simulator:
     run/start; not for :meth:`generate`).  trajectory: default a sinusoid over half
     the workspace.  noise: default NoiseModel.from_geometry(geometry); pass
     NoiseModel() for exact readings.  truth_path: ``.jsonl`` or ``.csv``.
-    realtime=False sends as fast as possible (no sleeping; tests).
+    realtime=False sends as fast as possible (no sleeping; tests).  keep=True keeps every
+    generated sample in :attr:`generated` (tests compare it with what arrived).
     """
 
     def __init__(
@@ -382,6 +383,7 @@ class Simulator:
         seed: int = 0,
         realtime: bool = True,
         max_lag: int = 5,
+        keep: bool = False,
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
     ):
@@ -406,6 +408,8 @@ class Simulator:
         self.sleep = sleep
         self.rng = np.random.default_rng(seed)
         self.stats = SimStats()
+        self.generated: list[SampleFrames] | None = [] if keep else None
+        """With keep=True: every generated sample (what the simulator meant to send), in order."""
         self.names = self.sensor_names(self.geometry)
         for n in [*self.names, *self.faults.stuck, *self.faults.bias]:
             if n not in self.codec.measurement_message:
@@ -610,6 +614,8 @@ class Simulator:
                     k += 1
                     continue
                 s = self.generate_sample(k)
+                if self.generated is not None:
+                    self.generated.append(s)
                 self._write_truth(s, next_sample)
                 self.stats.samples += 1
                 for m in s.frames:

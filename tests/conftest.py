@@ -35,3 +35,26 @@ def random_poses(geometry: Geometry, n: int, seed: int = 0) -> list[Pose]:
         R = rpy_to_matrix(r, p, y)
         out.append(Pose.from_matrix(geometry.home_position + dp, R))
     return out
+
+
+@pytest.fixture
+def vcan_channel() -> str:
+    """Name of a SocketCAN vcan interface that is up: vcan0 (``HEXAPOSE_VCAN_CHANNEL`` overrides).
+
+    The vcan tests run through ``tests/harness/run_vcan.py`` (host vcan0, else
+    inside User-Mode Linux); run directly on a host without vcan they skip.
+    """
+    import os
+    from pathlib import Path
+
+    name = os.environ.get("HEXAPOSE_VCAN_CHANNEL", "vcan0")
+    sysfs = Path("/sys/class/net") / name
+    if not sysfs.exists():
+        pytest.skip(f"{name} does not exist here: run the vcan tests with tests/harness/run_vcan.py")
+    try:
+        up = int((sysfs / "flags").read_text().strip(), 16) & 0x1
+    except (OSError, ValueError):
+        up = 0
+    if not up:
+        pytest.skip(f"{name} is not up")
+    return name
