@@ -125,19 +125,12 @@ SAMPLE_SET_SCHEMA: dict[str, Any] = {
     "required": ["timestamp", "sample", "values"],
 }
 
-SOLUTION_SCHEMA: dict[str, Any] = {
-    "title": "hexapose.Solution",
-    "description": "The decision of one loop tick: the solver's Solution plus the daemon's timing.",
-    "type": "object",
+_SOLVER_SOLUTION_SCHEMA: dict[str, Any] = {
+    "type": ["object", "null"],
+    "description": "hexapose.solvers.Solution.to_dict() of a fresh solve (null when the tick re-published a cached set or solved nothing)",
     "properties": {
-        "timestamp": {**_TIME_SCHEMA, "description": "tick time, wall clock"},
-        "tick": {"type": "integer"},
-        "sample": {"type": ["integer", "null"], "description": "sample counter of the set solved (null: none)"},
-        "status": {"type": "string", "enum": list(STATUS_CODES)},
-        "status_code": {"type": "integer"},
+        "status": {"type": "string"},
         "method": {"type": ["string", "null"]},
-        "method_code": {"type": ["integer", "null"]},
-        "valid": {"type": "boolean", "description": "the pose was published as valid"},
         "pose": _POSE_SCHEMA,
         "candidates": {"type": "array", "items": _POSE_SCHEMA},
         "residuals": {"type": "object", "additionalProperties": {"type": "number"}, "description": "measured - predicted (m or rad)"},
@@ -147,8 +140,27 @@ SOLUTION_SCHEMA: dict[str, Any] = {
         "refined": {"type": "boolean"},
         "worst": {"type": ["string", "null"]},
         "message": {"type": "string"},
-        "solve_time_us": {"type": ["number", "null"], "description": "time spent in solve, microseconds"},
-        "latency_us": {"type": ["number", "null"], "description": "newest input frame receive -> pose frame sent, microseconds"},
+    },
+}
+
+SOLUTION_SCHEMA: dict[str, Any] = {
+    "title": "hexapose.Solution",
+    "description": "The decision of one loop tick (written by the daemon): what was published and the solver's Solution.",
+    "type": "object",
+    "properties": {
+        "timestamp": {**_TIME_SCHEMA, "description": "when the tick's frames were sent, wall clock"},
+        "tick": {"type": "integer"},
+        "sample": {"type": ["integer", "null"], "description": "sample counter of the coherent set used (null: none)"},
+        "status": {"type": "string", "enum": list(STATUS_CODES)},
+        "status_code": {"type": "integer", "description": "DBC code: unique=0 .. no_data=6"},
+        "valid": {"type": "boolean", "description": "the pose was published as valid"},
+        "continuity": {"type": "boolean", "description": "ambiguous, resolved by continuity (flagged)"},
+        "fresh": {"type": "boolean", "description": "a new set was solved this tick (else the cached result was re-published)"},
+        "pose": {**_POSE_SCHEMA, "description": "the pose published as valid, else null"},
+        "solve_time_s": {"type": ["number", "null"], "description": "time spent in solve, s"},
+        "latency_s": {"type": ["number", "null"], "description": "newest input frame receive -> pose frame sent, s"},
+        "age_s": {"type": ["number", "null"], "description": "age of the set at the tick, s"},
+        "solution": _SOLVER_SOLUTION_SCHEMA,
     },
     "required": ["timestamp", "status", "pose"],
 }
@@ -351,44 +363,3 @@ def encode_tf(t_ns: int, position: Any, quaternion: Any) -> bytes:
     px, py, pz = (float(v) for v in position)
     w, x, y, z = (float(v) for v in quaternion)
     return (_TF_TEMPLATE % (sec, nsec, px, py, pz, x, y, z, w)).encode()
-
-
-def solution_record(
-    solution: Any,
-    *,
-    tick: int,
-    sample: int | None,
-    valid: bool | None = None,
-    status: str | None = None,
-    pose: Any = None,
-    solve_time_s: float | None = None,
-    latency_s: float | None = None,
-    **extra: Any,
-) -> dict[str, Any]:
-    """The /hexapose/solution record of one tick, from a ``hexapose.solvers.Solution``.
-
-    solution: the Solution (or None when nothing was solved: give `status`,
-        e.g. "stale" or "no_data").
-    valid: whether the pose was published as valid (default: ``solution.valid``).
-    pose: the pose published (a ``Pose``) when the daemon chose another one than
-        ``solution.pose`` (ambiguous resolved by continuity); default solution.pose.
-    solve_time_s, latency_s: seconds (stored as microseconds).
-    extra: further keys (kept as given).
-    """
-    if solution is not None:
-        d = solution.to_dict()
-        if pose is not None:
-            d["pose"] = pose.to_dict()
-        if status is not None:
-            d["status"] = status
-        d["valid"] = bool(solution.valid if valid is None else valid)
-    else:
-        d = {"status": status or "no_data", "method": None, "pose": pose.to_dict() if pose is not None else None, "valid": bool(valid)}
-    d["tick"] = int(tick)
-    d["sample"] = None if sample is None else int(sample)
-    d["status_code"] = STATUS_CODES.get(d["status"], -1)
-    d["method_code"] = METHOD_CODES.get(d.get("method") or "", None)
-    d["solve_time_us"] = None if solve_time_s is None else solve_time_s * 1e6
-    d["latency_us"] = None if latency_s is None else latency_s * 1e6
-    d.update(extra)
-    return d

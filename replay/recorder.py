@@ -266,7 +266,7 @@ class Recorder:
             self._drop(_SAMPLE)
 
     def solution(self, t_ns: int, record: Mapping[str, Any]) -> None:
-        """Record one tick's decision (see :func:`hexapose.replay.format.solution_record`).
+        """Record one tick's decision (shape: :data:`hexapose.replay.format.SOLUTION_SCHEMA`).
 
         When ``record["pose"]`` is set and ``record["valid"]`` is not False, the
         pose also goes to /hexapose/platform_tf as a foxglove.FrameTransform."""
