@@ -23,6 +23,7 @@ COMMANDS: list[tuple[str, str]] = [
     ("hexapose.daemon.cli_dbc", "dbc"),
     ("hexapose.daemon.cli_demo", "demo"),
     ("hexapose.daemon.cli_run", "run"),
+    ("hexapose.replay.cli_replay", "replay"),
     ("hexapose.daemon.cli_sim", "sim"),
     ("hexapose.solvers.cli_solve", "solve"),
     ("hexapose.daemon.cli_status", "status"),

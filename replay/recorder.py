@@ -242,12 +242,13 @@ class Recorder:
 
     # ------------------------------------------------------------------ caller side (the loop)
 
-    def frame_in(self, msg: Any) -> None:
-        """Record a received ``can.Message`` (its ``timestamp`` is the kernel receive time, s).
+    def frame_in(self, msg: Any, t_ns: int | None = None) -> None:
+        """Record a received ``can.Message``; its time is `t_ns` (wall-clock ns) when
+        given, else its ``timestamp`` (the kernel receive time, s).
 
         Never blocks; the message must not be mutated afterwards."""
         if self._accepting and len(self._q) < self.queue_size:
-            self._q.append((_RX, msg))
+            self._q.append((_RX, msg, t_ns))
         else:
             self._drop(_RX)
 
@@ -430,8 +431,10 @@ class Recorder:
             kind = item[0]
             if kind == _RX:
                 msg = item[1]
-                ts = msg.timestamp
-                t = int(ts * 1e9 + 0.5) if ts else time.time_ns()
+                t = item[2]
+                if t is None:
+                    ts = msg.timestamp
+                    t = int(ts * 1e9 + 0.5) if ts else time.time_ns()
                 add(rx, t, enc(msg, t, rs), t)
             elif kind == _TX:
                 msg = item[1]

@@ -1,0 +1,474 @@
+"""`hexapose replay ...`: look into, re-solve, play back, export, import and recover logs.
+
+    hexapose replay info LOG [--json] [--gap S]
+    hexapose replay solve LOG [--method M] [--geometry G] [--out OUT.mcap|OUT.csv] [--json]
+    hexapose replay play LOG --interface socketcan --channel vcan0 [--speed 1.0] [--loop]
+    hexapose replay export LOG [--csv FILE] [--candump FILE] [--topic rx|tx|both]
+    hexapose replay import CANDUMP.log --geometry G -o LOG.mcap [--dbc D] [--method M] [--rate HZ]
+    hexapose replay recover BROKEN.mcap -o FIXED.mcap
+
+Progress goes to stderr (a plain one-line bar, only on a terminal, only for work
+that lasts more than a second); results go to stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from hexapose.solvers.errors import HexaposeError
+
+from . import format as fmt
+
+
+class Progress:
+    """A stdlib progress bar on stderr: silent for the first second and when stderr is not a terminal."""
+
+    def __init__(self, label: str, enabled: bool | None = None, stream: Any = None):
+        self.label = label
+        self.stream = stream or sys.stderr
+        self.enabled = (hasattr(self.stream, "isatty") and self.stream.isatty()) if enabled is None else enabled
+        self.t0 = time.monotonic()
+        self.last = 0.0
+        self.shown = False
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if now - self.t0 < 1.0 or (now - self.last < 0.2 and done < total):
+            return
+        self.last = now
+        frac = done / total if total else 1.0
+        bar = "#" * int(30 * frac)
+        self.stream.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f}%  {now - self.t0:5.1f} s")
+        self.stream.flush()
+        self.shown = True
+
+    def done(self) -> None:
+        if self.shown:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _open(path: str) -> Any:
+    from .logread import Log
+
+    return Log(path)
+
+
+# --------------------------------------------------------------------------- info
+
+
+def _do_info(args: argparse.Namespace) -> int:
+    from .info import format_info, log_info
+
+    with _open(args.log) as log:
+        d = log_info(log, gap_s=args.gap)
+    print(json.dumps(d, indent=2) if args.json else format_info(d))
+    return 0
+
+
+# --------------------------------------------------------------------------- solve
+
+
+def _do_solve(args: argparse.Namespace) -> int:
+    from .resolve import AXES, check_method, resolve
+
+    check_method(args.method)
+    geometry = None
+    if args.geometry:
+        from hexapose.solvers import Geometry
+
+        from .logread import apply_sigma_overrides
+
+        geometry = Geometry.load(args.geometry) if Path(args.geometry).exists() or "/" in args.geometry else Geometry.example(args.geometry)
+    prog = Progress("decode")
+    t0 = time.perf_counter()
+    with _open(args.log) as log:
+        if geometry is not None:
+            geometry = apply_sigma_overrides(geometry, log.config.get("solver", {}))
+        rep = resolve(log, method=args.method, geometry=geometry, progress=prog)
+        prog.done()
+        elapsed = time.perf_counter() - t0
+        d = rep.differences()
+        frames_t = log.scan.times(log.channel_id(fmt.TOPIC_RX)) if log.channel_id(fmt.TOPIC_RX) is not None else []
+        span = (int(max(frames_t)) - int(min(frames_t))) / 1e9 if len(frames_t) > 1 else 0.0
+        statuses: dict[str, int] = {}
+        for s in rep.solutions:
+            k = s.status.value if s is not None else "bad_measurement"
+            statuses[k] = statuses.get(k, 0) + 1
+        same = (args.method is None or args.method == rep.recorded_method) and args.geometry is None
+        result = {
+            "method": rep.method,
+            "recorded_method": rep.recorded_method,
+            "frames_decoded": rep.decoded_frames,
+            "rejected": {f"0x{i:03X}:{r}": n for (i, r), n in sorted(rep.rejects.items())},
+            "sets": len(rep.sets),
+            "statuses": statuses,
+            "recorded_solves_matched": len(rep.matched),
+            "recorded_solves_unmatched": rep.unmatched,
+            "inputs_identical": rep.inputs_identical,
+            "compared": d["compared"],
+            "max_abs_difference": d["per_axis"],
+            "max_rotation_difference_rad": d["angle"],
+            "status_differs": d["status_differs"],
+            "log_seconds": span,
+            "elapsed_s": elapsed,
+            "speed_x_realtime": span / elapsed if elapsed > 0 else None,
+        }
+        if args.out:
+            _write_solve_out(Path(args.out), log, rep)
+            result["out"] = args.out
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(f"re-solved {len(rep.sets)} coherent sets from {rep.decoded_frames} frames with {rep.method} ({span:.2f} s of log in {elapsed:.2f} s, {result['speed_x_realtime'] or 0:.0f}x real time)")
+        print("statuses: " + ", ".join(f"{k} {v}" for k, v in sorted(statuses.items())))
+        if rep.rejects:
+            print("frames rejected: " + ", ".join(f"{k} {v}" for k, v in result["rejected"].items()))
+        if rep.matched or rep.unmatched:
+            print(f"recorded solves matched: {len(rep.matched)} (unmatched {rep.unmatched}); inputs identical to the recorded sets: {'yes' if rep.inputs_identical else 'NO'}")
+            label = "largest difference to the recorded poses" if same else f"differences {rep.method} - recorded {rep.recorded_method} (largest |.|)"
+            print(f"{label} over {d['compared']} poses:")
+            print("  " + "  ".join(f"{k} {d['per_axis'][k]:.3g} {'m' if k in AXES[:3] else 'rad'}" for k in AXES))
+            print(f"  rotation angle {d['angle']:.3g} rad; status differs on {d['status_differs']} ticks")
+        else:
+            print("no recorded solves to compare with (an imported capture?)")
+        if args.out:
+            print(f"wrote {args.out}")
+    return 0
+
+
+def _pose_cols(pose: Any) -> list[Any]:
+    if pose is None:
+        return [""] * 7
+    return [*(repr(float(x)) for x in pose.position), *(repr(float(x)) for x in pose.quaternion)]
+
+
+def _write_solve_out(out: Path, log: Any, rep: Any) -> None:
+    matched = {i: rec for i, _ss, rec in rep.matched}
+    if out.suffix.lower() == ".csv":
+        with open(out, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["newest_rx_ns", "sample", "status", "method", "x", "y", "z", "qw", "qx", "qy", "qz", "recorded_status", "rec_x", "rec_y", "rec_z", "rec_qw", "rec_qx", "rec_qy", "rec_qz"])
+            from hexapose.solvers import Pose
+
+            for i, (s, sol) in enumerate(zip(rep.sets, rep.solutions)):
+                rec = matched.get(i)
+                rsol = (rec or {}).get("solution") or {}
+                rpose = Pose.from_dict(rsol["pose"]) if rsol.get("pose") else None
+                w.writerow([s.newest_ns, s.sample, sol.status.value if sol else "bad_measurement", sol.method if sol else "", *_pose_cols(sol.pose if sol else None), rsol.get("status", ""), *_pose_cols(rpose)])
+        return
+    if out.suffix.lower() != ".mcap":
+        raise HexaposeError(f"--out: give a .csv or .mcap file, not {out.name}")
+    from mcap.writer import Writer
+
+    with open(out, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="hexapose replay solve")
+        w.add_metadata("hexapose", {"replayed_from": str(log.path), "method": rep.method})
+        for a in log.scan.attachments:
+            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        s_sol = w.register_schema(fmt.SOLUTION_SCHEMA["title"], "jsonschema", fmt.schema_bytes(fmt.SOLUTION_SCHEMA))
+        s_tf = w.register_schema(fmt.FRAME_TRANSFORM_SCHEMA["title"], "jsonschema", fmt.schema_bytes(fmt.FRAME_TRANSFORM_SCHEMA))
+        c_sol = w.register_channel(fmt.TOPIC_SOLUTION, "json", s_sol)
+        c_tf = w.register_channel(fmt.TOPIC_TF, "json", s_tf)
+        for k, (s, sol) in enumerate(zip(rep.sets, rep.solutions)):
+            t = s.newest_ns
+            d = sol.to_dict() if sol is not None else None
+            rec = {
+                "timestamp": fmt.stamp(t),
+                "tick": k + 1,
+                "sample": s.sample,
+                "status": sol.status.value if sol else "no_solution",
+                "status_code": fmt.STATUS_CODES.get(sol.status.value if sol else "no_solution", 4),
+                "valid": bool(sol and sol.valid),
+                "fresh": True,
+                "pose": sol.pose.to_dict() if sol is not None and sol.valid else None,
+                "solution": d,
+            }
+            w.add_message(c_sol, t, fmt.dumps(rec), t)
+            if sol is not None and sol.valid:
+                w.add_message(c_tf, t, fmt.encode_tf(t, sol.pose.position, sol.pose.quaternion), t)
+        w.finish()
+
+
+# --------------------------------------------------------------------------- play
+
+
+def play(messages: list[Any], t_ns: list[int], bus: Any, *, speed: float = 1.0, loop: bool = False, stop: Callable[[], bool] = lambda: False, clock: Callable[[], float] = time.perf_counter, sleep: Callable[[float], None] = time.sleep) -> dict[str, Any]:
+    """Send `messages` with their recorded spacing / `speed`, on absolute deadlines.
+
+    Deadline of frame k in pass j: start + (j * period + t_k - t_0) / speed, so
+    timing errors never add up (python-can's MessageSync, canplayer).  Returns
+    {"sent", "passes", "late_p50_us", "late_p99_us", "late_max_us", "errors"}.
+    """
+    if not messages:
+        return {"sent": 0, "passes": 0, "late_p50_us": 0.0, "late_p99_us": 0.0, "late_max_us": 0.0, "errors": 0}
+    if speed <= 0:
+        raise HexaposeError("--speed must be > 0")
+    base = t_ns[0]
+    rel = [(t - base) / 1e9 / speed for t in t_ns]
+    gaps = [b - a for a, b in zip(rel, rel[1:]) if b > a]
+    period = rel[-1] + (sorted(gaps)[len(gaps) // 2] if gaps else 0.001)
+    start = clock() + 0.01
+    late: list[float] = []
+    sent = errors = passes = 0
+    import can
+
+    while True:
+        for k, msg in enumerate(messages):
+            deadline = start + passes * period + rel[k]
+            now = clock()
+            if deadline - now > 0:
+                sleep(deadline - now)
+                now = clock()
+            try:
+                bus.send(msg)
+                sent += 1
+            except can.CanError:
+                errors += 1
+            late.append(now - deadline)
+            if stop():
+                loop = False
+                break
+        passes += 1
+        if not loop:
+            break
+    late.sort()
+    q = lambda p: late[min(len(late) - 1, int(p * len(late)))] * 1e6  # noqa: E731
+    return {"sent": sent, "passes": passes, "late_p50_us": q(0.5), "late_p99_us": q(0.99), "late_max_us": late[-1] * 1e6, "errors": errors}
+
+
+def _do_play(args: argparse.Namespace) -> int:
+    from hexapose.daemon.bus import open_bus
+
+    topics = {"rx": [fmt.TOPIC_RX], "tx": [fmt.TOPIC_TX], "both": [fmt.TOPIC_RX, fmt.TOPIC_TX]}[args.topic]
+    from .logread import Frames
+
+    with _open(args.log) as log:
+        frames = Frames.concat([log.frames(t) for t in topics])
+        fd = log.fd or args.fd
+    msgs = list(frames.messages())
+    times = frames.t_ns.tolist()
+    if not msgs:
+        raise HexaposeError(f"{args.log}: no frames on {', '.join(topics)}")
+    bus = open_bus(args.interface, args.channel, args.bitrate, fd, context=args.bus_context)
+    span = (times[-1] - times[0]) / 1e9
+    print(f"playing {len(msgs)} frames ({span:.2f} s at speed {args.speed:g}{', looping' if args.loop else ''}) on {args.interface or '?'}:{args.channel or '?'}", file=sys.stderr)
+    try:
+        res = play(msgs, times, bus, speed=args.speed, loop=args.loop)
+    except KeyboardInterrupt:
+        res = None
+    finally:
+        bus.shutdown()
+    if res is not None:
+        print(f"sent {res['sent']} frames in {res['passes']} pass(es); lateness p50 {res['late_p50_us']:.0f} us, p99 {res['late_p99_us']:.0f} us, max {res['late_max_us']:.0f} us; send errors {res['errors']}")
+    return 0
+
+
+# --------------------------------------------------------------------------- export / import
+
+
+def _do_export(args: argparse.Namespace) -> int:
+    if not args.csv and not args.candump:
+        raise HexaposeError("export: give --csv FILE and/or --candump FILE")
+    with _open(args.log) as log:
+        if args.csv:
+            n = export_csv(log, Path(args.csv))
+            print(f"wrote {n} ticks to {args.csv}")
+        if args.candump:
+            topics = {"rx": [fmt.TOPIC_RX], "tx": [fmt.TOPIC_TX], "both": [fmt.TOPIC_RX, fmt.TOPIC_TX]}[args.topic]
+            n = export_candump(log, Path(args.candump), topics, args.channel)
+            print(f"wrote {n} frames to {args.candump}")
+    return 0
+
+
+CSV_COLUMNS = [
+    "t_ns", "tick", "sample", "status", "status_code", "valid", "continuity", "fresh",
+    "x", "y", "z", "qw", "qx", "qy", "qz", "method", "solver_status", "cost", "latency_us", "solve_time_us",
+]
+
+
+def export_csv(log: Any, out: Path) -> int:
+    """One row per tick: the published pose (empty when not valid) and the status."""
+    from hexapose.solvers import Pose
+
+    rows = log.json_messages(fmt.TOPIC_SOLUTION)
+    with open(out, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(CSV_COLUMNS)
+        for t, r in rows:
+            sol = r.get("solution") or {}
+            pose = Pose.from_dict(r["pose"]) if r.get("pose") else None
+            lat = r.get("latency_s")
+            st = r.get("solve_time_s")
+            w.writerow([
+                t, r.get("tick", ""), "" if r.get("sample") is None else r["sample"], r.get("status", ""), r.get("status_code", ""),
+                int(bool(r.get("valid"))), int(bool(r.get("continuity"))), int(bool(r.get("fresh", True))),
+                *_pose_cols(pose), sol.get("method", "") or "", sol.get("status", ""), "" if sol.get("cost") is None else sol.get("cost"),
+                "" if lat is None else f"{lat * 1e6:.1f}", "" if st is None else f"{st * 1e6:.1f}",
+            ])
+    return len(rows)
+
+
+def export_candump(log: Any, out: Path, topics: list[str], channel: str | None = None) -> int:
+    """The frames of `topics` as candump -L lines, in time order."""
+    from .candump import format_line
+    from .logread import Frames
+
+    frames = Frames.concat([log.frames(t) for t in topics])
+    ch = channel or log.info.get("bus_channel") or "can0"
+    with open(out, "w") as f:
+        for i in range(len(frames)):
+            n = int(frames.dlc[i])
+            f.write(
+                format_line(
+                    int(frames.t_ns[i]), ch, int(frames.id[i]), bytes(frames.data[i, :n]) if not frames.remote[i] else b"",
+                    extended=bool(frames.extended[i]), fd=bool(frames.fd[i]), brs=bool(frames.brs[i]),
+                    error=bool(frames.error[i]), remote=bool(frames.remote[i]), dlc=n,
+                )
+                + "\n"
+            )
+    return len(frames)
+
+
+def import_candump(src: Path, out: Path, geometry: str, *, dbc: str | None = None, fd: bool = False, method: str = "auto", rate: float | None = None) -> int:
+    """Write the frames of a candump -L file as /can/rx of a new self-contained log `out`."""
+    import can
+
+    from hexapose.solvers import Geometry
+
+    from .candump import parse_lines
+    from .recorder import Recorder, shipped_dbc
+
+    if out.exists():
+        raise HexaposeError(f"{out}: exists; not overwriting")
+    gpath = Path(geometry)
+    if gpath.exists():
+        g = Geometry.load(gpath)
+        gtext: Any = gpath
+    else:
+        from hexapose.solvers import example_path
+
+        try:
+            gtext = example_path(geometry)
+        except Exception as exc:
+            raise HexaposeError(f"--geometry: no file or shipped example named {geometry!r}") from exc
+        g = Geometry.example(geometry)
+    try:
+        with open(src) as f:
+            frames = list(parse_lines(f))
+    except OSError as exc:
+        raise HexaposeError(f"{src}: cannot read: {exc.strerror or exc}") from exc
+    if any(fr.fd for fr in frames):
+        fd = True
+    if rate is None:
+        rate = 0.0
+    config = {"solver": {"method": method, "legs": [], "refine": True}, "loop": {"rate_hz": rate}, "bus": {"fd": fd}, "geometry": {"name": g.name}, "imported_from": str(src)}
+    with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
+        rec = Recorder(tmp, dbc=dbc if dbc else shipped_dbc(fd), geometry=gtext, config=config, metadata={"method": method, "geometry_name": g.name, "imported_from": str(src)}, fd=fd, queue_size=len(frames) + 100, fsync=False, rotate_bytes=None, rotate_seconds=None, bus_channel=frames[0].channel if frames else None)
+        rec.start()
+        for fr in frames:
+            msg = can.Message(
+                timestamp=fr.t_ns / 1e9, arbitration_id=fr.arbitration_id, is_extended_id=fr.extended, is_fd=fr.fd, bitrate_switch=fr.brs,
+                error_state_indicator=fr.esi, is_error_frame=fr.error, is_remote_frame=fr.remote, dlc=fr.dlc if fr.remote else len(fr.data), data=fr.data, check=False,
+            )
+            rec.frame_in(msg, fr.t_ns)
+        rec.close()
+        st = rec.state()
+        if st["state"] == "error" or st["dropped"]:
+            raise HexaposeError(f"import: writing failed: {st['error'] or str(st['dropped']) + ' frames dropped'}")
+        os.replace(rec.files[-1], out)
+    return len(frames)
+
+
+def _do_import(args: argparse.Namespace) -> int:
+    n = import_candump(Path(args.candump), Path(args.output), args.geometry, dbc=args.dbc, fd=args.fd, method=args.method, rate=args.rate)
+    print(f"imported {n} frames into {args.output}")
+    return 0
+
+
+# --------------------------------------------------------------------------- recover
+
+
+def _do_recover(args: argparse.Namespace) -> int:
+    from .recover import recover
+
+    prog = Progress("recover")
+    t0 = time.perf_counter()
+    res = recover(args.broken, args.output, progress=prog)
+    prog.done()
+    dt = time.perf_counter() - t0
+    state = "was already finished" if res.was_finished else f"was cut off ({res.problem})"
+    print(
+        f"saved {res.messages} messages in {res.chunks} chunks, {res.attachments} attachments, {res.metadata} metadata records "
+        f"to {args.output} ({res.bytes_in:,} -> {res.bytes_out:,} bytes, {res.bytes_in / 1e6 / dt if dt > 0 else math.inf:.0f} MB/s); input {state}"
+        + (f"; {res.bad_chunks} damaged chunks skipped" if res.bad_chunks else "")
+    )
+    return 0
+
+
+# --------------------------------------------------------------------------- parser
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("replay", help="inspect, re-solve, play back, export/import and recover MCAP logs", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    rs = p.add_subparsers(dest="replay_command", metavar="ACTION")
+    rs.required = True
+
+    a = rs.add_parser("info", help="duration, topics with counts and rates, attachments, geometry, method, drops, gaps")
+    a.add_argument("log")
+    a.add_argument("--json", action="store_true", help="machine-readable output")
+    a.add_argument("--gap", type=float, default=0.1, metavar="S", help="report intervals longer than S seconds (default 0.1)")
+    a.set_defaults(func=_do_info)
+
+    a = rs.add_parser("solve", help="rebuild the coherent sets from the raw frames and re-solve them")
+    a.add_argument("log")
+    a.add_argument("--method", default=None, help="solver method (default: the recorded one)")
+    a.add_argument("--geometry", default=None, metavar="G", help="geometry TOML or shipped example name (default: the attached one)")
+    a.add_argument("--out", default=None, metavar="OUT.mcap|OUT.csv", help="write the re-solved poses")
+    a.add_argument("--json", action="store_true")
+    a.set_defaults(func=_do_solve)
+
+    a = rs.add_parser("play", help="send the recorded input frames on a bus with their original timing")
+    a.add_argument("log")
+    from hexapose.daemon.bus import add_bus_arguments
+
+    add_bus_arguments(a)
+    a.add_argument("--speed", type=float, default=1.0, help="time scale (2 = twice as fast)")
+    a.add_argument("--loop", action="store_true", help="start again at the end (Ctrl-C stops)")
+    a.add_argument("--topic", choices=("rx", "tx", "both"), default="rx", help="which recorded frames (default rx: the daemon's inputs)")
+    a.set_defaults(func=_do_play)
+
+    a = rs.add_parser("export", help="poses+status as CSV, frames as candump -L")
+    a.add_argument("log")
+    a.add_argument("--csv", default=None, metavar="FILE", help="one row per tick")
+    a.add_argument("--candump", default=None, metavar="FILE", help="candump -L lines")
+    a.add_argument("--topic", choices=("rx", "tx", "both"), default="rx", help="frames for --candump (default rx)")
+    a.add_argument("--channel", default=None, help="interface name written in candump lines (default: the recorded one, else can0)")
+    a.set_defaults(func=_do_export)
+
+    a = rs.add_parser("import", help="turn a candump -L capture into a log hexapose can solve")
+    a.add_argument("candump")
+    a.add_argument("--geometry", required=True, metavar="G", help="geometry TOML or shipped example name")
+    a.add_argument("-o", "--output", required=True, metavar="LOG.mcap")
+    a.add_argument("--dbc", default=None, help="DBC the frames follow (default: the shipped one)")
+    a.add_argument("--fd", action="store_true", help="CAN FD profile (automatic when the capture has FD frames)")
+    a.add_argument("--method", default="auto", help="solver method to note in the log (default auto)")
+    a.add_argument("--rate", type=float, default=None, help="loop rate of the machine, Hz (noted in the log)")
+    a.set_defaults(func=_do_import)
+
+    a = rs.add_parser("recover", help="rewrite a cut-off file into a valid indexed one")
+    a.add_argument("broken")
+    a.add_argument("-o", "--output", required=True, metavar="FIXED.mcap")
+    a.set_defaults(func=_do_recover)

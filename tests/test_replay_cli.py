@@ -1,0 +1,210 @@
+"""`hexapose replay ...` on synthetic logs written through the Recorder the way the daemon writes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from mcap.reader import NonSeekingReader, SeekingReader
+
+from hexapose.daemon.cli import main
+from hexapose.replay import format as fmt
+from hexapose.replay.candump import format_line, parse_line
+from hexapose.replay.logread import Log
+from hexapose.replay.synth import make_log
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object, list]:
+    d = tmp_path_factory.mktemp("log")
+    return make_log(d, seconds=1.0, rate=500, seed=3)
+
+
+def _json(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict:
+    capsys.readouterr()
+    assert main(argv) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_info_counts_match_what_was_sent(synthetic, capsys) -> None:
+    path, stand, samples = synthetic
+    d = _json(capsys, ["replay", "info", str(path), "--json"])
+    n_frames = sum(len(s.frames) for s in samples)
+    assert d["topics"][fmt.TOPIC_RX]["count"] == n_frames
+    assert d["topics"][fmt.TOPIC_SOLUTION]["count"] == len(samples)
+    assert d["topics"][fmt.TOPIC_SAMPLE_SET]["count"] == stand.solved
+    assert d["topics"][fmt.TOPIC_SOLUTION]["rate_hz"] == pytest.approx(500, rel=1e-3)
+    assert d["duration_s"] == pytest.approx((len(samples) - 1) / 500, abs=1e-3)
+    assert d["finished"] and d["drops"] == 0 and d["gaps"] == {}
+    assert d["geometry"] == "general-6-6" and d["method"] == "auto"
+    assert set(d["attachments"]) == {fmt.ATTACH_DBC, fmt.ATTACH_GEOMETRY, fmt.ATTACH_CONFIG}
+    capsys.readouterr()
+    assert main(["replay", "info", str(path)]) == 0
+    text = capsys.readouterr().out
+    assert "/can/rx" in text and "finished (indexed)" in text
+
+
+def test_info_reports_gaps(tmp_path: Path, capsys) -> None:
+    from hexapose.replay.recorder import Recorder
+
+    rec = Recorder(tmp_path, fsync=False).start()
+    t0 = 1.7e9
+    for k in range(100):
+        t = t0 + k * 0.002 + (0.5 if k >= 50 else 0.0)  # half a second missing after frame 50
+        rec.frame_in(can.Message(timestamp=t, arbitration_id=0x100, data=bytes(8)))
+    rec.close()
+    d = _json(capsys, ["replay", "info", rec.files[0], "--json"])
+    g = d["gaps"][fmt.TOPIC_RX]
+    assert g["count"] == 1 and g["largest_s"] == pytest.approx(0.502, abs=1e-6)
+
+
+def test_solve_gives_identical_poses(synthetic, capsys) -> None:
+    path, stand, samples = synthetic
+    d = _json(capsys, ["replay", "solve", str(path), "--json"])
+    assert d["sets"] == stand.solved and d["recorded_solves_matched"] == stand.solved
+    assert d["recorded_solves_unmatched"] == 0 and d["inputs_identical"]
+    assert d["compared"] == stand.solved
+    assert max(d["max_abs_difference"].values()) <= 1e-12  # identical (round-off at most)
+    assert d["status_differs"] == 0
+
+
+def test_solve_with_another_method_reports_differences(synthetic, capsys, tmp_path: Path) -> None:
+    path, stand, _ = synthetic
+    out = tmp_path / "re.csv"
+    d = _json(capsys, ["replay", "solve", str(path), "--method", "lengths_only", "--json", "--out", str(out)])
+    diffs = d["max_abs_difference"]
+    assert set(diffs) == {"x", "y", "z", "roll", "pitch", "yaw"}
+    assert 0 < max(diffs.values()) < 1e-3  # a different estimator of the same pose: differs, but only at the noise
+    rows = out.read_text().splitlines()
+    assert len(rows) == stand.solved + 1 and rows[0].startswith("newest_rx_ns,sample,status")
+
+
+def test_solve_out_mcap_is_valid(synthetic, tmp_path: Path, capsys) -> None:
+    path, stand, _ = synthetic
+    out = tmp_path / "re.mcap"
+    _json(capsys, ["replay", "solve", str(path), "--json", "--out", str(out)])
+    with open(out, "rb") as f:
+        n = sum(1 for _, ch, _m in SeekingReader(f).iter_messages() if ch.topic == fmt.TOPIC_TF)
+    assert n == stand.solved
+
+
+def test_export_csv_one_row_per_tick(synthetic, tmp_path: Path, capsys) -> None:
+    path, _, samples = synthetic
+    out = tmp_path / "poses.csv"
+    assert main(["replay", "export", str(path), "--csv", str(out)]) == 0
+    import csv
+
+    rows = list(csv.DictReader(open(out)))
+    assert len(rows) == len(samples)
+    valid = [r for r in rows if r["valid"] == "1"]
+    assert valid and all(r["status"] == "unique" for r in valid)
+    # the exported pose is the true pose within the sensor noise budget (micrometres)
+    for r, s in zip(rows, samples):
+        if r["valid"] == "1":
+            assert abs(float(r["x"]) - s.truth.position[0]) < 1e-4
+
+
+def test_candump_export_import_round_trip(synthetic, tmp_path: Path, capsys) -> None:
+    path, _, samples = synthetic
+    a, b, imp = tmp_path / "a.log", tmp_path / "b.log", tmp_path / "imported.mcap"
+    assert main(["replay", "export", str(path), "--candump", str(a), "--channel", "vcan0"]) == 0
+    lines = a.read_text().splitlines()
+    assert len(lines) == sum(len(s.frames) for s in samples)
+    assert lines[0].startswith("(") and " vcan0 " in lines[0] and "#" in lines[0]
+    assert main(["replay", "import", str(a), "--geometry", "general-6-6", "-o", str(imp)]) == 0
+    assert main(["replay", "export", str(imp), "--candump", str(b)]) == 0
+    assert b.read_text() == a.read_text()
+    d = _json(capsys, ["replay", "solve", str(imp), "--json"])
+    assert d["sets"] == len(samples) and d["statuses"] == {"unique": len(samples)}
+
+
+def test_candump_line_forms() -> None:
+    cases = [
+        (dict(arbitration_id=0x123, data=bytes.fromhex("DEADBEEF")), "(1700000000.123456) vcan0 123#DEADBEEF"),
+        (dict(arbitration_id=0x1ABCDEF0, data=b"\x01", extended=True), "(1700000000.123456) vcan0 1ABCDEF0#01"),
+        (dict(arbitration_id=0x7FF, data=b"", remote=True, dlc=4), "(1700000000.123456) vcan0 7FF#R4"),
+        (dict(arbitration_id=0x100, data=bytes(12), fd=True, brs=True), "(1700000000.123456) vcan0 100##1" + "00" * 12),
+        (dict(arbitration_id=0x80, data=bytes(8), error=True), "(1700000000.123456) vcan0 20000080#" + "00" * 8),
+    ]
+    for kw, line in cases:
+        assert format_line(1700000000123456000, "vcan0", **kw) == line
+        f = parse_line(line)
+        assert f.t_ns == 1700000000123456000 and f.arbitration_id == kw["arbitration_id"]
+        assert f.data == kw["data"] or f.remote
+        assert format_line(f.t_ns, f.channel, f.arbitration_id, f.data, extended=f.extended, fd=f.fd, brs=f.brs, error=f.error, remote=f.remote, dlc=f.dlc) == line
+
+
+def test_import_rejects_garbage_naming_the_line(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "bad.log"
+    bad.write_text("(1700000000.000000) vcan0 123#00\nthis is not candump\n")
+    assert main(["replay", "import", str(bad), "--geometry", "general-6-6", "-o", str(tmp_path / "x.mcap")]) == 1
+    assert "line 2" in capsys.readouterr().err
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_frames_parse_fixed_equals_json(synthetic) -> None:
+    """The numpy fixed-layout parser and json.loads agree on every record."""
+    path, _, _ = synthetic
+    from hexapose.replay.logread import parse_frames_json
+
+    with Log(path) as log:
+        fast = log.frames()
+        cid = log.channel_id(fmt.TOPIC_RX)
+        from hexapose.replay.scan import iter_chunk_messages
+
+        recs = sorted(((t, d) for _, t, d in iter_chunk_messages(log.scan, {cid})), key=lambda x: x[0])
+    slow = parse_frames_json(recs, 8)
+    for k in ("t_ns", "id", "extended", "fd", "brs", "error", "remote", "dlc", "data"):
+        assert np.array_equal(getattr(fast, k), getattr(slow, k)), k
+
+
+def test_batch_decode_equals_codec_decode_on_garbage() -> None:
+    """Vectorised decode with the codec's tables == codec.decode frame by frame, faults included."""
+    from hexapose.daemon.codec import Codec
+    from hexapose.replay.batchdecode import decode_frames
+    from hexapose.replay.logread import Frames
+    from hexapose.solvers import Geometry
+    from hexapose.replay.synth import samples
+
+    codec = Codec.from_dbc()
+    g = Geometry.example("general-6-6")
+    msgs = [m for s in samples(g, codec, 300, 500.0) for m in s.frames]
+    rng = np.random.default_rng(7)
+    ids = sorted(codec.input_ids)
+    for k in range(400):  # garbage: random ids/payloads, bad CRCs, wrong DLC, repeats, error/remote frames
+        kind = k % 6
+        base = msgs[rng.integers(len(msgs))]
+        if kind == 0:
+            m = can.Message(timestamp=base.timestamp, arbitration_id=int(rng.choice(ids)), data=bytes(rng.integers(0, 256, 8, dtype=np.uint8)))
+        elif kind == 1:
+            m = can.Message(timestamp=base.timestamp, arbitration_id=base.arbitration_id, data=bytes(base.data[:5]))
+        elif kind == 2:
+            m = can.Message(timestamp=base.timestamp, arbitration_id=base.arbitration_id, data=bytes(base.data))  # a repeat
+        elif kind == 3:
+            m = can.Message(timestamp=base.timestamp, arbitration_id=int(rng.integers(0, 0x7FF)), data=bytes(8))
+        elif kind == 4:
+            m = can.Message(timestamp=base.timestamp, arbitration_id=base.arbitration_id, is_error_frame=True, data=bytes(8))
+        else:
+            m = can.Message(timestamp=base.timestamp, arbitration_id=base.arbitration_id, is_remote_frame=True, dlc=8)
+        msgs.insert(int(rng.integers(len(msgs))), m)
+    ref = Codec.from_dbc()
+    expected = [(i, ref.decode(m)) for i, m in enumerate(msgs)]
+    n = len(msgs)
+    fr = Frames(
+        np.array([round(m.timestamp * 1e9) for m in msgs], np.int64), np.array([m.arbitration_id for m in msgs], np.int64),
+        np.array([m.is_extended_id for m in msgs]), np.array([m.is_fd for m in msgs]), np.array([m.bitrate_switch for m in msgs]),
+        np.array([m.is_error_frame for m in msgs]), np.array([m.is_remote_frame for m in msgs]), np.array([len(m.data) if not m.is_remote_frame else m.dlc for m in msgs], np.int64),
+        np.array([bytes(m.data).ljust(8, b"\0")[:8] for m in msgs], dtype="S8").view(np.uint8).reshape(n, 8),
+    )
+    dec = decode_frames(codec, fr)
+    ok = [(i, f) for i, f in expected if f is not None]
+    assert dec.index.tolist() == [i for i, _ in ok]
+    for k, (i, f) in enumerate(ok):
+        assert dec.sample[k] == f.sample
+        for name, v in f.values.items():
+            assert dec.values[name][k] == v  # bit-identical
+    assert dec.rejects == dict(ref.rejects)
+    assert len(ref.rejects) >= 5
