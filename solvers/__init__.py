@@ -10,6 +10,7 @@ from .measurement import Measurement
 from .pose import Pose
 from .solution import Solution, Status
 from .solving import METHOD_CODES, METHODS, STATUS_CODES, solve
+from .batch import BatchSolution, solve_batch
 
 __all__ = [
     "BusError",
@@ -36,4 +37,6 @@ __all__ = [
     "METHOD_CODES",
     "STATUS_CODES",
     "solve",
+    "solve_batch",
+    "BatchSolution",
 ]

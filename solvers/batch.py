@@ -1,0 +1,960 @@
+"""`solve_batch`: N measurements at once, vectorised with numpy (for replay and studies).
+
+The same pipeline as :func:`hexapose.solvers.solve` (see :mod:`.solving`),
+step for step, on arrays: closed form -> candidates -> gated scoring ->
+chi-square tests -> bounded, branch-guarded Gauss-Newton refinement.  Rows
+are grouped by which sensors they carry (NaN in t1/t2 = encoder not fitted),
+each group is solved in one vectorised pass.  Results agree with N single
+calls to round-off (pose to ~1e-12, same status codes; an iteration count can
+differ by one where a step lands exactly at the stopping tolerance).
+
+Outputs are plain arrays (:class:`BatchSolution`); status and method are the
+integer codes of PLAN/README (unique=0, ambiguous=1, degenerate=2,
+inconsistent=3, no_solution=4; six_angles=1 ... lengths_only=5).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from . import kernel as K
+from . import methods as Mth
+from . import solving as S
+from .geometry import Geometry
+from .measurement import Measurement
+from .pose import Pose
+from .rotation import Array, matrix_to_quat, quat_to_matrix
+
+UNIQUE, AMBIGUOUS, DEGENERATE, INCONSISTENT, NO_SOLUTION = 0, 1, 2, 3, 4
+OK = -1
+
+
+@dataclass
+class BatchSolution:
+    """Per-row results of :func:`solve_batch` (N rows).
+
+    position (N, 3) m and quaternion (N, 4) (w, x, y, z): the chosen pose, NaN
+    when there is none (degenerate / no_solution).  status (N,) int8 codes;
+    method (N,) int8 codes; cost (N,) chi2/dof; condition (N,); iterations
+    (N,) int; refined (N,) bool; n_candidates (N,) int; worst (N,) name of
+    the measurement that disagrees most ('' unless inconsistent);
+    alt_position / alt_quaternion: the runner-up candidate (closed form, not
+    refined), NaN when there is only one.
+    """
+
+    position: Array
+    quaternion: Array
+    status: np.ndarray
+    method: np.ndarray
+    cost: Array
+    condition: Array
+    iterations: np.ndarray
+    refined: np.ndarray
+    n_candidates: np.ndarray
+    worst: np.ndarray
+    alt_position: Array
+    alt_quaternion: Array
+    messages: dict[int, str] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.status.shape[0])
+
+    def pose(self, n: int) -> Pose | None:
+        if not np.all(np.isfinite(self.position[n])):
+            return None
+        return Pose(self.position[n], self.quaternion[n])
+
+
+# --------------------------------------------------------------------------- vector helpers
+
+
+def _dot(a: Array, b: Array) -> Array:
+    return np.einsum("...i,...i->...", a, b)
+
+
+def _unit(a: Array) -> Array:
+    return a / np.sqrt(_dot(a, a))[..., None]
+
+
+def _perp_frame(e: Array) -> tuple[Array, Array]:
+    """Vectorised :func:`methods._perp_frame` (same axis choice rule)."""
+    ax = np.abs(e)
+    k = np.zeros_like(e)
+    c0 = (ax[..., 0] <= ax[..., 1]) & (ax[..., 0] <= ax[..., 2])
+    c1 = ~c0 & (ax[..., 1] <= ax[..., 2])
+    c2 = ~c0 & ~c1
+    k[..., 0] = c0
+    k[..., 1] = c1
+    k[..., 2] = c2
+    g = _unit(np.cross(k, e))
+    h = np.cross(e, g)
+    return g, h
+
+
+def _leg_point(C: K.Consts, i: int, rho: Array, t1: Array, t2: Array) -> Array:
+    u, v, w, a = (np.array(x) for x in (C.u[i], C.v[i], C.w[i], C.a[i]))
+    s2, c2 = np.sin(t2), np.cos(t2)
+    s1, c1 = np.sin(t1), np.cos(t1)
+    n = s2[:, None] * u + c2[:, None] * (c1[:, None] * w - s1[:, None] * v)
+    return a + rho[:, None] * n
+
+
+def _rotate_left(d: Array, R: Array) -> Array:
+    """Rot(d) @ R for rotation vectors d (M, 3)."""
+    th2 = _dot(d, d)
+    small = th2 < 1e-16
+    th = np.sqrt(np.where(small, 1.0, th2))
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
+    d0, d1, d2 = d[:, 0], d[:, 1], d[:, 2]
+    Q = np.empty((d.shape[0], 3, 3))
+    Q[:, 0, 0] = 1.0 - b * (d1 * d1 + d2 * d2)
+    Q[:, 1, 1] = 1.0 - b * (d0 * d0 + d2 * d2)
+    Q[:, 2, 2] = 1.0 - b * (d0 * d0 + d1 * d1)
+    Q[:, 0, 1] = -a * d2 + b * d0 * d1
+    Q[:, 1, 0] = a * d2 + b * d0 * d1
+    Q[:, 0, 2] = a * d1 + b * d0 * d2
+    Q[:, 2, 0] = -a * d1 + b * d0 * d2
+    Q[:, 1, 2] = -a * d0 + b * d1 * d2
+    Q[:, 2, 1] = a * d0 + b * d1 * d2
+    return Q @ R
+
+
+def _distance(ell: float, p1: Array, R1: Array, p2: Array, R2: Array) -> Array:
+    rel = np.einsum("...ji,...jk->...ik", R1, R2)
+    tr = rel[..., 0, 0] + rel[..., 1, 1] + rel[..., 2, 2]
+    s = np.sqrt((rel[..., 2, 1] - rel[..., 1, 2]) ** 2 + (rel[..., 0, 2] - rel[..., 2, 0]) ** 2 + (rel[..., 1, 0] - rel[..., 0, 1]) ** 2)
+    ang = np.arctan2(s, tr - 1.0)
+    dp = p1 - p2
+    return np.sqrt(_dot(dp, dp) + (ell * ang) ** 2)
+
+
+def _step_norm(ell: float, dx: Array) -> Array:
+    return np.sqrt(_dot(dx[:, :3], dx[:, :3]) + ell * ell * _dot(dx[:, 3:], dx[:, 3:]))
+
+
+def _wrap(a: Array) -> Array:
+    return np.where((a > -math.pi) & (a <= math.pi), a, a - K.TWO_PI * np.floor((a + math.pi) / K.TWO_PI))
+
+
+# --------------------------------------------------------------------------- the measurement layout of a group
+
+
+class _Layout:
+    """Column layout of one sensor pattern: names, weights and where each column comes from."""
+
+    def __init__(self, C: K.Consts, has_t1: Sequence[bool], has_t2: Sequence[bool], npass: int):
+        self.has_t1 = list(has_t1)
+        self.has_t2 = list(has_t2)
+        self.npass = npass
+        names = [f"L{i + 1}" for i in range(6)] + [f"L{7 + k}" for k in range(npass)]
+        self.enc_cols: list[tuple[int, int]] = []  # (leg, 1|2)
+        for i in range(6):
+            if has_t1[i]:
+                names.append(f"t1_{i + 1}")
+                self.enc_cols.append((i, 1))
+                if has_t2[i]:
+                    names.append(f"t2_{i + 1}")
+                    self.enc_cols.append((i, 2))
+        self.names = names
+        self.n = len(names)
+        self.w = np.array([C.wL] * 6 + [C.wP] * npass + [C.wE] * len(self.enc_cols))
+        self.index = {nm: k for k, nm in enumerate(names)}
+
+
+def _measured(lay: _Layout, L: Array, P: Array, t1: Array, t2: Array) -> Array:
+    cols = [L, P[:, : lay.npass]]
+    for i, kind in lay.enc_cols:
+        cols.append((t1 if kind == 1 else t2)[:, i : i + 1])
+    return np.concatenate(cols, axis=1)
+
+
+def _predict(C: K.Consts, G: Geometry, lay: _Layout, p: Array, R: Array, jac: bool) -> tuple[Array, Array | None]:
+    """Predicted readings (M, n) and, if jac, d(pred)/dx (M, n, 6) at poses p (M,3), R (M,3,3)."""
+    q = np.einsum("mij,lj->mli", R, G.B)
+    d = q + p[:, None, :] - G.A
+    rho = np.sqrt(np.einsum("mli,mli->ml", d, d))
+    preds = [rho]
+    rows = []
+    if jac:
+        n = d / rho[..., None]
+        rows.append(np.concatenate((n, np.cross(q, n)), axis=2))
+    if lay.npass:
+        qp = np.einsum("mij,lj->mli", R, G.B_passive[: lay.npass])
+        dp = qp + p[:, None, :] - G.A_passive[: lay.npass]
+        rp = np.sqrt(np.einsum("mli,mli->ml", dp, dp))
+        preds.append(rp)
+        if jac:
+            n = dp / rp[..., None]
+            rows.append(np.concatenate((n, np.cross(qp, n)), axis=2))
+    for i, kind in lay.enc_cols:
+        di = d[:, i]
+        u, v, w = np.array(C.u[i]), np.array(C.v[i]), np.array(C.w[i])
+        X = di @ w
+        Y = -(di @ v)
+        hh = np.maximum(X * X + Y * Y, 1e-300)
+        if kind == 1:
+            preds.append(np.arctan2(Y, X)[:, None])
+            if jac:
+                gv = -(X[:, None] * v + Y[:, None] * w) / hh[:, None]
+        else:
+            s = di @ u
+            h = np.sqrt(hh)
+            preds.append(np.arctan2(s, h)[:, None])
+            if jac:
+                r2 = rho[:, i] ** 2
+                k1 = h / r2
+                k2 = s / (h * r2)
+                gv = k1[:, None] * u - k2[:, None] * (di - s[:, None] * u)
+        if jac:
+            rows.append(np.concatenate((gv, np.cross(q[:, i], gv)), axis=1)[:, None, :])
+    pred = np.concatenate(preds, axis=1)
+    J = np.concatenate(rows, axis=1) if jac else None
+    return pred, J
+
+
+def _weighted_residuals(lay: _Layout, meas: Array, pred: Array) -> Array:
+    r = meas - pred
+    ne = 6 + lay.npass
+    for c, (i, kind) in enumerate(lay.enc_cols):
+        if kind == 1:
+            r[:, ne + c] = _wrap(r[:, ne + c])
+    return r * lay.w
+
+
+def _chol_solve(N: Array, g: Array) -> tuple[Array, Array, Array]:
+    """Batched 6x6 Cholesky solve mirroring kernel.solve_normal; returns (dx, ok, Lfactor)."""
+    M = N.shape[0]
+    tol = 1e-14 * np.max(np.diagonal(N, axis1=1, axis2=2), axis=1)
+    L = np.zeros((M, 6, 6))
+    ok = np.ones(M, dtype=bool)
+    for j in range(6):
+        s = N[:, j, j] - np.sum(L[:, j, :j] ** 2, axis=1)
+        ok &= s > tol
+        d = np.sqrt(np.where(s > 0, s, 1.0))
+        L[:, j, j] = d
+        for i in range(j + 1, 6):
+            L[:, i, j] = (N[:, i, j] - np.sum(L[:, i, :j] * L[:, j, :j], axis=1)) / d
+    y = np.zeros((M, 6))
+    for i in range(6):
+        y[:, i] = (g[:, i] - np.sum(L[:, i, :i] * y[:, :i], axis=1)) / L[:, i, i]
+    x = np.zeros((M, 6))
+    for i in range(5, -1, -1):
+        x[:, i] = (y[:, i] - np.sum(L[:, i + 1 :, i] * x[:, i + 1 :], axis=1)) / L[:, i, i]
+    return x, ok, L
+
+
+class _LinB:
+    """Vectorised :class:`solving._Lin` over M candidate poses."""
+
+    def __init__(self, C: K.Consts, G: Geometry, lay: _Layout, meas: Array, p: Array, R: Array):
+        self.p, self.R = p, R
+        pred, J = _predict(C, G, lay, p, R, True)
+        self.res = _weighted_residuals(lay, meas, pred)
+        self.J = J * lay.w[None, :, None]  # type: ignore[operator]
+        N = np.einsum("mni,mnj->mij", self.J, self.J)
+        g = np.einsum("mni,mn->mi", self.J, self.res)
+        self.dx, self.ok, self.L = _chol_solve(N, g)
+        self.rr = _dot(self.res, self.res)
+        self.chi2_lin = np.where(self.ok, np.maximum(0.0, self.rr - _dot(g, self.dx)), self.rr)
+        self.step = np.where(self.ok, _step_norm(C.ell, self.dx), np.inf)
+
+
+def _worst_b(lay: _Layout, res: Array, J: Array, L: Array, ok: Array) -> np.ndarray:
+    """Vectorised w-test: name of the largest r_i / sqrt(1 - h_ii) per row."""
+    M, n = res.shape
+    y = np.zeros((M, n, 6))
+    for i in range(6):
+        y[:, :, i] = (J[:, :, i] - np.sum(L[:, None, i, :i] * y[:, :, :i], axis=2)) / L[:, None, i, i]
+    h = np.sum(y * y, axis=2)
+    red = 1.0 - h
+    wv = np.where(red >= 1e-9, np.abs(res) / np.sqrt(np.where(red >= 1e-9, red, 1.0)), -1.0)
+    idx = np.argmax(wv, axis=1)
+    none = (wv.max(axis=1) < 0) | ~ok
+    idx = np.where(none, np.argmax(np.abs(res), axis=1), idx)
+    names = np.array(lay.names, dtype=object)
+    return names[idx]
+
+
+# --------------------------------------------------------------------------- closed forms (vectorised)
+
+
+class _CF:
+    """Vectorised closed-form output for M rows with up to nc candidates each."""
+
+    def __init__(self, M: int, nc: int, n: int):
+        self.p = np.full((M, nc, 3), np.nan)
+        self.R = np.full((M, nc, 3, 3), np.nan)
+        self.valid = np.zeros((M, nc), dtype=bool)
+        self.used = np.zeros((M, n), dtype=bool)
+        self.condition = np.full(M, np.nan)
+        self.fail = np.full(M, OK, dtype=np.int8)
+        self.message = np.full(M, "", dtype=object)
+
+
+def _roots_b(C: K.Consts, pc: Mth.PairConsts, L: Array, Bi: Array, Bj: Array):  # type: ignore[no-untyped-def]
+    """Vectorised :func:`methods._roots_about_axis`: returns p (M,2,3), R (M,2,3,3), k (M,), cond, fail, message."""
+    M = Bi.shape[0]
+    fail = np.full(M, OK, dtype=np.int8)
+    msg = np.full(M, "", dtype=object)
+    e = Bj - Bi
+    Dm = np.sqrt(_dot(e, e))
+    bad = Dm < Mth.SHARED_JOINT_TOL
+    fail[bad] = DEGENERATE
+    msg[bad] = "B_i and B_j coincide: the rotation axis B_iB_j is undefined"
+    e = e / np.where(bad, 1.0, Dm)[:, None]
+    g, h = _perp_frame(e)
+    Mid = (Bi + Bj) / 2
+    qual = np.full((M, len(pc.others)), -np.inf)
+    bases = np.zeros((M, len(pc.others)))
+    ratios = np.zeros((M, len(pc.others)))
+    worst_ratio = np.zeros(M)
+    worst_leg = np.full(M, -1)
+    ks = []
+    for col, (k, al, be, ga, d2, chi) in enumerate(pc.others):
+        ks.append(k)
+        if d2 < 1e-12:
+            continue
+        c0 = Mid + al * e - np.array(C.a[k])
+        G_ = _dot(c0, g)
+        H_ = _dot(c0, h)
+        A = 2.0 * np.sqrt((G_ * G_ + H_ * H_) * d2)
+        rho = L[:, k]
+        c = rho * rho - _dot(c0, c0) - d2
+        okA = A > 0.0
+        ratio = c / np.where(okA, A, 1.0)
+        upd = okA & (np.abs(ratio) > worst_ratio)
+        worst_ratio = np.where(upd, np.abs(ratio), worst_ratio)
+        worst_leg = np.where(upd, k, worst_leg)
+        valid = okA & (np.abs(ratio) <= 1.0)
+        qual[:, col] = np.where(valid, (1.0 - ratio * ratio) * A * A / (rho * rho), -np.inf)
+        bases[:, col] = np.arctan2(H_, G_) - chi
+        ratios[:, col] = ratio
+    best = np.argmax(qual, axis=1)
+    anyv = np.isfinite(qual[np.arange(M), best])
+    nosol = ~anyv & (worst_ratio > 1.0 + Mth.ROOT_SLACK) & (fail == OK)
+    for r in np.nonzero(nosol)[0]:
+        msg[r] = f"no rotation about B_iB_j fits: leg {worst_leg[r] + 1} length cannot be reached (|c|/sqrt(a^2+b^2) = {worst_ratio[r]:.6g})"
+    fail[nosol] = NO_SOLUTION
+    tang = ~anyv & ~nosol & (fail == OK)
+    fail[tang] = DEGENERATE
+    msg[tang] = "every other leg is tangent (double root): the rotation about B_iB_j is ill-conditioned"
+    ratio = ratios[np.arange(M), best]
+    base = bases[np.arange(M), best]
+    s = np.sqrt(np.maximum(0.0, 1.0 - ratio * ratio))
+    with np.errstate(divide="ignore"):
+        cond = np.where(s > 0, 1.0 / np.where(s > 0, s, 1.0), np.inf)
+    dg = (cond > Mth.ROOT_COND_LIMIT) & (fail == OK)
+    for r in np.nonzero(dg)[0]:
+        msg[r] = f"the two roots about B_iB_j coincide (condition {cond[r]:.3g})"
+    fail[dg] = DEGENERATE
+    half = np.arccos(np.clip(ratio, -1.0, 1.0))
+    F = np.stack([np.array(pc.f), np.array(pc.g), np.array(pc.h)], axis=0)  # rows f, g, h
+    m = np.array(pc.m)
+    ps, Rs = [], []
+    for sign in (1.0, -1.0):
+        phi = base + sign * half
+        cp, sp = np.cos(phi)[:, None], np.sin(phi)[:, None]
+        E2 = cp * g + sp * h
+        E3 = -sp * g + cp * h
+        E = np.stack([e, E2, E3], axis=2)  # columns
+        R = E @ F
+        p = Mid - R @ m
+        ps.append(p)
+        Rs.append(R)
+    k_arr = np.array(ks)[best]
+    return np.stack(ps, axis=1), np.stack(Rs, axis=1), k_arr, cond, fail, msg
+
+
+def _cf_four(C: K.Consts, G: Geometry, lay: _Layout, L: Array, t1: Array, t2: Array, i: int, j: int) -> _CF:
+    M = L.shape[0]
+    out = _CF(M, 2, lay.n)
+    pc = Mth.pair_consts(C, i, j)
+    if pc.shared:
+        out.fail[:] = DEGENERATE
+        out.condition[:] = np.inf
+        out.message[:] = f"legs {i + 1} and {j + 1} share a platform joint: B{i + 1}B{j + 1} does not fix the rotation axis"
+        return out
+    Bi = _leg_point(C, i, L[:, i], t1[:, i], t2[:, i])
+    Bj = _leg_point(C, j, L[:, j], t1[:, j], t2[:, j])
+    p, R, k, cond, fail, msg = _roots_b(C, pc, L, Bi, Bj)
+    out.p, out.R = p, R
+    out.fail, out.message = fail, msg
+    ok = fail == OK
+    out.valid[ok] = True
+    out.condition = np.where(ok | np.isfinite(cond), cond, np.nan)
+    out.condition[(fail != OK) & ~((fail == DEGENERATE) & (cond > Mth.ROOT_COND_LIMIT))] = np.nan
+    for nm in (f"L{i + 1}", f"L{j + 1}", f"t1_{i + 1}", f"t2_{i + 1}", f"t1_{j + 1}", f"t2_{j + 1}"):
+        out.used[:, lay.index[nm]] = True
+    out.used[np.arange(M), k] = True
+    return out
+
+
+def _cf_six(C: K.Consts, G: Geometry, lay: _Layout, L: Array, t1: Array, t2: Array, i: int, j: int, k: int) -> _CF:
+    M = L.shape[0]
+    out = _CF(M, 1, lay.n)
+    bi, bj, bk = (np.array(C.b[x]) for x in (i, j, k))
+    f1 = bj - bi
+    nf = np.cross(f1, bk - bi)
+    area2 = float(np.linalg.norm(nf))
+    if np.linalg.norm(f1) < Mth.SHARED_JOINT_TOL or area2 < Mth.SHARED_JOINT_TOL**2 * 1e3 or area2 < 1e-9 * C.ell * C.ell:
+        out.fail[:] = DEGENERATE
+        out.condition[:] = np.inf
+        out.message[:] = f"platform joints of legs {i + 1}, {j + 1}, {k + 1} are shared or collinear: three points do not fix the pose"
+        return out
+    Bs = [_leg_point(C, x, L[:, x], t1[:, x], t2[:, x]) for x in (i, j, k)]
+    e1 = Bs[1] - Bs[0]
+    ne = np.cross(e1, Bs[2] - Bs[0])
+    bad = (np.sqrt(_dot(e1, e1)) < Mth.SHARED_JOINT_TOL) | (np.sqrt(_dot(ne, ne)) < 1e-12)
+    E1, E3 = _unit(e1), _unit(ne)
+    E2 = np.cross(E3, E1)
+    F1, F3 = f1 / np.linalg.norm(f1), nf / area2
+    F2 = np.cross(F3, F1)
+    R = np.stack([E1, E2, E3], axis=2) @ np.stack([F1, F2, F3], axis=0)
+    cb = (Bs[0] + Bs[1] + Bs[2]) / 3
+    cp = (bi + bj + bk) / 3
+    p = cb - R @ cp
+    out.p[:, 0], out.R[:, 0] = p, R
+    out.valid[:, 0] = ~bad
+    out.fail[bad] = DEGENERATE
+    out.message[bad] = "measured joints B are collinear"
+    out.condition[:] = np.where(bad, np.inf, C.ell * C.ell / area2)
+    for x in (i, j, k):
+        for nm in (f"L{x + 1}", f"t1_{x + 1}", f"t2_{x + 1}"):
+            out.used[:, lay.index[nm]] = True
+    return out
+
+
+def _length_misfit_b(C: K.Consts, G: Geometry, L: Array, p: Array, R: Array, skip: Array) -> Array:
+    q = np.einsum("mij,lj->mli", R, G.B)
+    d = q + p[:, None, :] - G.A
+    rho = np.sqrt(np.einsum("mli,mli->ml", d, d))
+    e2 = (rho - L) ** 2
+    e2[skip] = 0.0
+    return e2.sum(axis=1)
+
+
+def _cf_three(C: K.Consts, G: Geometry, lay: _Layout, L: Array, t1: Array, t2: Array, i: int, j: int) -> _CF:
+    M = L.shape[0]
+    out = _CF(M, 2, lay.n)
+    pc = Mth.pair_consts(C, i, j)
+    if pc.shared:
+        out.fail[:] = DEGENERATE
+        out.condition[:] = np.inf
+        out.message[:] = f"legs {i + 1} and {j + 1} share a platform joint"
+        return out
+    Bi = _leg_point(C, i, L[:, i], t1[:, i], t2[:, i])
+    u, v, w, a = (np.array(x) for x in (C.u[j], C.v[j], C.w[j], C.a[j]))
+    c1, s1 = np.cos(t1[:, j])[:, None], np.sin(t1[:, j])[:, None]
+    wp = c1 * w - s1 * v
+    q = a - Bi
+    rho = L[:, j]
+    qw, qu = _dot(q, wp), _dot(q, u)
+    A = np.hypot(qw, qu)
+    c = (pc.D * pc.D - _dot(q, q) - rho * rho) / (2.0 * rho)
+    fail = out.fail
+    msg = out.message
+    zero = A <= 0.0
+    fail[zero] = DEGENERATE
+    msg[zero] = f"the circle of B{j + 1} is centred on B{i + 1}"
+    ratio = c / np.where(zero, 1.0, A)
+    far = (np.abs(ratio) > 1.0 + Mth.ROOT_SLACK) & (fail == OK)
+    for r in np.nonzero(far)[0]:
+        msg[r] = f"the circle of B{j + 1} does not meet the sphere about B{i + 1} (|c|/A = {abs(ratio[r]):.6g})"
+    fail[far] = NO_SOLUTION
+    ratio = np.clip(ratio, -1.0, 1.0)
+    s = np.sqrt(1.0 - ratio * ratio)
+    with np.errstate(divide="ignore"):
+        cond_cs = np.where(s > 0, 1.0 / np.where(s > 0, s, 1.0), np.inf)
+    tang = (cond_cs > Mth.ROOT_COND_LIMIT) & (fail == OK)
+    for r in np.nonzero(tang)[0]:
+        msg[r] = f"the circle of B{j + 1} is tangent to the sphere about B{i + 1} (condition {cond_cs[r]:.3g})"
+    fail[tang] = DEGENERATE
+    out.condition = np.where(zero, np.inf, np.where(far, np.nan, cond_cs))
+    base = np.arctan2(qu, qw)
+    half = np.arccos(ratio)
+    conds = [cond_cs]
+    sub_fail, sub_msg = [], []
+    for slot, sign in enumerate((1.0, -1.0)):
+        tt = base + sign * half
+        s2, c2 = np.sin(tt)[:, None], np.cos(tt)[:, None]
+        Bj = a + rho[:, None] * (s2 * u + c2 * wp)
+        p, R, k, cond, f2, m2 = _roots_b(C, pc, L, Bi, Bj)
+        good = (f2 == OK) & (fail == OK)
+        sub_fail.append(f2)
+        sub_msg.append(m2)
+        conds.append(np.where(good, cond, -np.inf))
+        skip = np.zeros((M, 6), dtype=bool)
+        skip[:, [i, j]] = True
+        skip[np.arange(M), k] = True
+        m0 = _length_misfit_b(C, G, L, p[:, 0], R[:, 0], skip)
+        m1 = _length_misfit_b(C, G, L, p[:, 1], R[:, 1], skip)
+        pick = np.where(m1 < m0, 1, 0)
+        out.p[:, slot] = p[np.arange(M), pick]
+        out.R[:, slot] = R[np.arange(M), pick]
+        out.valid[:, slot] = good
+        out.used[np.nonzero(good)[0], k[good]] = True
+    # compact: a row whose first root failed but second succeeded has its candidate in slot 0
+    shift = ~out.valid[:, 0] & out.valid[:, 1]
+    out.p[shift, 0], out.R[shift, 0] = out.p[shift, 1], out.R[shift, 1]
+    out.valid[shift, 0], out.valid[shift, 1] = True, False
+    none = (fail == OK) & ~out.valid[:, 0]
+    # like the single form, report the failure of the last root tried
+    fail[none] = sub_fail[1][none]
+    for r in np.nonzero(none)[0]:
+        msg[r] = sub_msg[1][r]
+    ok = fail == OK
+    cmax = np.max(np.stack(conds, axis=1), axis=1)
+    out.condition = np.where(ok, cmax, out.condition)
+    out.condition[none] = np.nan
+    for nm in (f"L{i + 1}", f"L{j + 1}", f"t1_{i + 1}", f"t2_{i + 1}", f"t1_{j + 1}"):
+        out.used[:, lay.index[nm]] = True
+    return out
+
+
+def _cf_passive(C: K.Consts, G: Geometry, lay: _Layout, L: Array, P: Array) -> _CF:
+    M = L.shape[0]
+    out = _CF(M, 1, lay.n)
+    pc = Mth.passive_consts(C)
+    if pc.inverse is None:
+        out.fail[:] = DEGENERATE
+        out.condition[:] = pc.condition
+        out.message[:] = pc.reason
+        return out
+    rho = np.concatenate([L, P[:, :3]], axis=1)
+    rhs = rho * rho - np.array(pc.c0)
+    x = rhs @ np.array(pc.inverse).T
+    cx, cy, qx, qy, r11, r12, r21, r22, cc = x.T
+    cz2 = cc - cx * cx - cy * cy
+    scale = np.maximum(cc, 1e-12)
+    low = cz2 <= 1e-12 * scale
+    neg = low & (cz2 < -1e-6 * scale)
+    for r in np.nonzero(neg)[0]:
+        out.message[r] = f"|c|^2 < c_x^2 + c_y^2 ({cz2[r]:.3g} m^2): the lengths fit no pose"
+    out.fail[neg] = NO_SOLUTION
+    zz = low & ~neg
+    out.fail[zz] = DEGENERATE
+    out.message[zz] = "the platform origin is in the base plane (c_z = 0): the two mirror poses merge"
+    cz = np.sqrt(np.where(low, 1.0, cz2))
+    r31 = (qx - r11 * cx - r21 * cy) / cz
+    r32 = (qy - r12 * cx - r22 * cy) / cz
+    c1 = np.stack([r11, r21, r31], axis=1)
+    c2 = np.stack([r12, r22, r32], axis=1)
+    n1, n2 = np.sqrt(_dot(c1, c1)), np.sqrt(_dot(c2, c2))
+    tiny = ~low & ((n1 < 1e-6) | (n2 < 1e-6))
+    out.fail[tiny] = NO_SOLUTION
+    out.message[tiny] = "the linear solve gives no rotation"
+    c1 = c1 / np.where(n1 > 0, n1, 1.0)[:, None]
+    c2 = c2 / np.where(n2 > 0, n2, 1.0)[:, None]
+    err = (_dot(c1, c2) / 2)[:, None]
+    x1 = _unit(c1 - err * c2)
+    x2 = _unit(c2 - err * c1)
+    x3 = np.cross(x1, x2)
+    out.R[:, 0] = np.stack([x1, x2, x3], axis=2)
+    out.p[:, 0] = np.stack([cx, cy, cz], axis=1)
+    out.valid[:, 0] = out.fail == OK
+    out.condition[:] = pc.condition
+    out.used[:, : 6 + min(3, lay.npass)] = True
+    return out
+
+
+# --------------------------------------------------------------------------- selection and refinement
+
+
+def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refine: bool, max_iter: int, tol: float, res_out: Array | None) -> dict[str, Array]:
+    """Vectorised :func:`solving.select` for the rows of cf without a failure."""
+    rows = np.nonzero(cf.fail == OK)[0]
+    M = rows.size
+    nvalid = cf.valid[rows].sum(axis=1)
+    ell = C.ell
+    dof = lay.n - 6
+    T = K.chi2_threshold(dof)
+    meas_r = meas[rows]
+    p0, R0 = cf.p[rows, 0], cf.R[rows, 0]
+    lin0 = _LinB(C, G, lay, meas_r, p0, R0)
+    two = nvalid >= 2
+    best_is1 = np.zeros(M, dtype=bool)
+    ambiguous = np.zeros(M, dtype=bool)
+    radius = np.full(M, S.MAX_MOVE)
+    bp, bR = p0.copy(), R0.copy()
+    b_res, b_J, b_dx, b_ok, b_L = lin0.res.copy(), lin0.J.copy(), lin0.dx.copy(), lin0.ok.copy(), lin0.L.copy()
+    b_chi2, b_lin = lin0.chi2_lin.copy(), np.ones(M, dtype=bool)
+    alt_p = np.full((M, 3), np.nan)
+    alt_R = np.full((M, 3, 3), np.nan)
+    if np.any(two):
+        t = np.nonzero(two)[0]
+        meas_t = meas_r[t]
+        pa, Ra = cf.p[rows[t], 0], cf.R[rows[t], 0]
+        pb, Rb = cf.p[rows[t], 1], cf.R[rows[t], 1]
+        # gate (solving._gated)
+        kappa = 5.0 * np.maximum(1.0, np.where(np.isfinite(cf.condition[rows[t]]), cf.condition[rows[t]], 1.0))
+        sig_e = kappa / C.wE
+        sig_l = 3.0 / C.wL + meas_t[:, :6].max(axis=1) * sig_e
+        lim = np.empty((t.size, lay.n))
+        for k, nm in enumerate(lay.names):
+            if nm[0] == "L":
+                lim[:, k] = S.GATE * sig_l * (C.wL if k < 6 else C.wP)
+            else:
+                lim[:, k] = S.GATE * sig_e * C.wE
+        lim = np.where(cf.used[rows[t]], np.inf, lim)
+        ra = _weighted_residuals(lay, meas_t, _predict(C, G, lay, pa, Ra, False)[0])
+        rb = _weighted_residuals(lay, meas_t, _predict(C, G, lay, pb, Rb, False)[0])
+        ga = np.any(np.abs(ra) > lim, axis=1)
+        gb = np.any(np.abs(rb) > lim, axis=1)
+        rra, rrb = _dot(ra, ra), _dot(rb, rb)
+        both = ga & gb
+        ga = np.where(both, ~(rra <= rrb), ga)  # the best raw one (first on ties) is linearised
+        gb = np.where(both, rra <= rrb, gb)
+        la = lin0  # candidate 0 of all rows is linearised already (rows t are a subset)
+        lb = _LinB(C, G, lay, meas_t, pb, Rb)
+        sep = _distance(ell, pa, Ra, pb, Rb)
+        rad = np.minimum(S.MAX_MOVE, 0.5 * sep)
+        sa = np.where(ga | (la.step[t] > rad), np.where(ga, rra, la.rr[t]), la.chi2_lin[t])
+        sb = np.where(gb | (lb.step > rad), np.where(gb, rrb, lb.rr), lb.chi2_lin)
+        pick_b = sb < sa
+        best_is1[t] = pick_b
+        radius[t] = rad
+        runner = np.where(pick_b, sa, sb)
+        ambiguous[t] = (dof > 0) & (runner <= T)
+        # best candidate's data
+        tb = t[pick_b]
+        bp[tb], bR[tb] = pb[pick_b], Rb[pick_b]
+        b_res[tb], b_J[tb], b_dx[tb], b_ok[tb], b_L[tb] = lb.res[pick_b], lb.J[pick_b], lb.dx[pick_b], lb.ok[pick_b], lb.L[pick_b]
+        b_chi2[tb] = lb.chi2_lin[pick_b]
+        # a gated best (not linearised) cannot be refined
+        b_lin[t] = np.where(pick_b, ~gb, ~ga)
+        b_chi2[t] = np.where(b_lin[t], b_chi2[t], np.where(pick_b, rrb, rra))
+        alt_p[t] = np.where(pick_b[:, None], pa, pb)
+        alt_R[t] = np.where(pick_b[:, None, None], Ra, Rb)
+    has_dx = b_ok & b_lin
+    res_final = None
+    if refine:
+        p, R = bp.copy(), bR.copy()
+        its = np.zeros(M, dtype=np.int64)
+        kept = np.ones(M, dtype=bool)
+        rho_min = np.maximum(1e-3, meas_r[:, :6].min(axis=1))
+        active = has_dx.copy()
+        dx = b_dx.copy()
+        skipped = ~has_dx
+        for _ in range(max_iter):
+            a = np.nonzero(active)[0]
+            if a.size == 0:
+                break
+            pn = p[a] + dx[a, :3]
+            Rn = _rotate_left(dx[a, 3:], R[a])
+            its[a] += 1
+            s = _step_norm(ell, dx[a])
+            dist = _distance(ell, bp[a], bR[a], pn, Rn)
+            left = ~np.isfinite(s) | (dist > radius[a])
+            p[a], R[a] = pn, Rn
+            la_ = a[left]
+            kept[la_] = False
+            p[la_], R[la_] = bp[la_], bR[la_]
+            stop = left | (s < tol) | (s * s / rho_min[a] < tol)
+            active[a[stop]] = False
+            cont = a[~stop]
+            if cont.size and _ < max_iter - 1:
+                nl = _LinB(C, G, lay, meas_r[cont], p[cont], R[cont])
+                dx[cont] = nl.dx
+                # a singular system mid-way keeps the current pose (as the single form)
+                active[cont[~nl.ok]] = False
+        kept &= ~skipped
+        its = np.where(skipped, 0, its)
+        res_final = _weighted_residuals(lay, meas_r, _predict(C, G, lay, p, R, False)[0])
+        chi2 = _dot(res_final, res_final)
+        incons = (dof > 0) & (chi2 > T)
+        worst = np.full(M, "", dtype=object)
+        if np.any(incons):
+            ii = np.nonzero(incons)[0]
+            fin = _LinB(C, G, lay, meas_r[ii], p[ii], R[ii])
+            worst[ii] = _worst_b(lay, fin.res, fin.J, fin.L, fin.ok)
+    else:
+        p, R = bp, bR
+        its = np.zeros(M, dtype=np.int64)
+        kept = np.zeros(M, dtype=bool)
+        chi2 = b_chi2
+        incons = (dof > 0) & (chi2 > T)
+        worst = np.full(M, "", dtype=object)
+        if np.any(incons):
+            ii = np.nonzero(incons)[0]
+            e = b_res[ii] - np.where(b_ok[ii, None], np.einsum("mni,mi->mn", b_J[ii], b_dx[ii]), 0.0)
+            worst[ii] = _worst_b(lay, e, b_J[ii], b_L[ii], b_ok[ii])
+        res_final = b_res
+    if res_out is not None:
+        phys = res_final / lay.w
+        if not refine:
+            used_best = cf.used[rows]
+            phys = np.where(used_best, np.nan, phys)
+        res_out[rows] = phys
+    status = np.where(incons, INCONSISTENT, np.where(ambiguous, AMBIGUOUS, UNIQUE)).astype(np.int8)
+    cost = chi2 / dof if dof > 0 else np.where(chi2 == 0, 0.0, np.inf)
+    return {
+        "rows": rows, "p": p, "R": R, "status": status, "cost": cost, "iterations": its, "refined": kept,
+        "worst": worst, "n_candidates": nvalid, "alt_p": alt_p, "alt_R": alt_R,
+    }  # fmt: skip
+
+
+# --------------------------------------------------------------------------- Newton (vectorised)
+
+
+def _newton_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, p0: Array, R0: Array, tol: float, max_iter: int) -> dict[str, Array]:
+    M = meas.shape[0]
+    p, R = p0.copy(), R0.copy()
+    rho_m = meas[:, :6]
+    e2 = C.ell * C.ell
+    outcome = np.zeros(M, dtype=np.int8)  # 0 running/capped, 1 converged, 2 diverged, 3 singular
+    its = np.zeros(M, dtype=np.int64)
+    Jl = np.tile(np.eye(6), (M, 1, 1))
+    for _ in range(max_iter):
+        a = np.nonzero(outcome == 0)[0]
+        if a.size == 0:
+            break
+        q = np.einsum("mij,lj->mli", R[a], G.B)
+        d = q + p[a, None, :] - G.A
+        rho = np.sqrt(np.einsum("mli,mli->ml", d, d))
+        n = d / rho[..., None]
+        J = np.concatenate((n, np.cross(q, n)), axis=2)
+        its[a] += 1
+        rhs = rho_m[a] - rho
+        try:
+            dx = np.linalg.solve(J, rhs[..., None])[..., 0]
+            sing = np.zeros(a.size, dtype=bool)
+        except np.linalg.LinAlgError:
+            dx = np.zeros((a.size, 6))
+            sing = np.zeros(a.size, dtype=bool)
+            for r in range(a.size):
+                try:
+                    dx[r] = np.linalg.solve(J[r], rhs[r])
+                except np.linalg.LinAlgError:
+                    sing[r] = True
+        Jl[a] = J
+        outcome[a[sing]] = 3
+        ok = ~sing
+        a2, dx2 = a[ok], dx[ok]
+        p[a2] = p[a2] + dx2[:, :3]
+        R[a2] = _rotate_left(dx2[:, 3:], R[a2])
+        step = np.sqrt(_dot(dx2[:, :3], dx2[:, :3]) + e2 * _dot(dx2[:, 3:], dx2[:, 3:]))
+        moved = np.sqrt(_dot(p[a2] - p0[a2], p[a2] - p0[a2]))
+        div = ~np.isfinite(step) | (step > S.NEWTON_DIVERGE) | (moved > S.NEWTON_DIVERGE)
+        outcome[a2[div]] = 2
+        outcome[a2[~div & (step < tol)]] = 1
+    with np.errstate(all="ignore"):
+        cond = np.linalg.cond(Jl)
+    cond = np.where(outcome == 3, np.inf, cond)
+    outcome = np.where((outcome == 1) & ~(cond < S.NEWTON_SINGULAR_COND), 3, outcome)
+    return {"p": p, "R": R, "outcome": outcome, "iterations": its, "condition": cond}
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def solve_batch(
+    geometry: Geometry,
+    lengths: Array,
+    t1: Array | None = None,
+    t2: Array | None = None,
+    passive: Array | None = None,
+    method: str = "auto",
+    refine: bool = True,
+    *,
+    legs: Sequence[int] | None = None,
+    prior: Pose | tuple[Array, Array] | None = None,
+    max_iterations: int = S.DEFAULT_MAX_ITERATIONS,
+    tol: float = S.DEFAULT_TOL,
+    residuals: bool = False,
+) -> BatchSolution:
+    """Solve N measurements; same results as N calls of :func:`hexapose.solvers.solve`.
+
+    lengths (N, 6) m; t1, t2 (N, 6) rad with NaN where an encoder is not
+    fitted (None = no encoders); passive (N, k) m (None = none).  method, legs,
+    max_iterations, tol: as in solve.  prior (lengths_only warm start): one
+    Pose for every row, or (positions (N, 3), quaternions (N, 4)); default the
+    home pose.  residuals=True adds ``residual_names``/``residuals`` (N, n)
+    attributes per sensor pattern (only when every row has the same pattern).
+
+    Invalid rows (a non-positive or non-finite length) raise MeasurementError
+    naming the row, as Measurement would.
+    """
+    from .errors import MeasurementError
+
+    C = K.consts(geometry)
+    L = np.asarray(lengths, dtype=float)
+    if L.ndim != 2 or L.shape[1] != 6:
+        raise MeasurementError(f"lengths: expected shape (N, 6), got {L.shape}")
+    N = L.shape[0]
+    T1 = np.full((N, 6), np.nan) if t1 is None else np.asarray(t1, dtype=float).reshape(N, 6)
+    T2 = np.full((N, 6), np.nan) if t2 is None else np.asarray(t2, dtype=float).reshape(N, 6)
+    npg = len(geometry.passive_legs)
+    P = np.zeros((N, 0)) if passive is None else np.asarray(passive, dtype=float).reshape(N, -1)
+    if P.shape[1] > npg:
+        raise MeasurementError(f"passive: {P.shape[1]} passive lengths but the geometry has {npg} passive legs")
+    bad = ~np.all(np.isfinite(L) & (L > 0), axis=1) | ~np.all(np.isfinite(P) & (P > 0), axis=1)
+    if np.any(bad):
+        raise MeasurementError(f"row {int(np.nonzero(bad)[0][0])}: lengths must be finite positive metres")
+    t2_bad = np.isfinite(T2) & ~np.isfinite(T1)
+    if np.any(t2_bad):
+        raise MeasurementError(f"row {int(np.nonzero(np.any(t2_bad, axis=1))[0][0])}: t2 without t1")
+
+    out = BatchSolution(
+        position=np.full((N, 3), np.nan), quaternion=np.full((N, 4), np.nan),
+        status=np.full(N, NO_SOLUTION, dtype=np.int8), method=np.zeros(N, dtype=np.int8),
+        cost=np.full(N, np.nan), condition=np.full(N, np.nan), iterations=np.zeros(N, dtype=np.int64),
+        refined=np.zeros(N, dtype=bool), n_candidates=np.zeros(N, dtype=np.int64),
+        worst=np.full(N, "", dtype=object), alt_position=np.full((N, 3), np.nan), alt_quaternion=np.full((N, 4), np.nan),
+    )  # fmt: skip
+    h1 = np.isfinite(T1)
+    h2 = np.isfinite(T2)
+    pattern = np.packbits(np.concatenate([h1, h2], axis=1), axis=1, bitorder="little")
+    keys, inverse = np.unique(pattern, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    res_arr = None
+    for gk in range(keys.shape[0]):
+        idx = np.nonzero(inverse == gk)[0]
+        has_t1 = h1[idx[0]].tolist()
+        has_t2 = h2[idx[0]].tolist()
+        lay = _Layout(C, has_t1, has_t2, P.shape[1])
+        # _resolve works on presence only: ask it with a representative Obs
+        rep = _obs_from_row(L[idx[0]], T1[idx[0]], T2[idx[0]], P[idx[0]], npg)
+        meth, legs0, why = S._resolve(geometry, C, rep, method, legs)
+        code = S.METHOD_CODES[meth]
+        out.method[idx] = code
+        if why:
+            out.status[idx] = NO_SOLUTION
+            for r in idx:
+                out.messages[int(r)] = why
+            continue
+        Lg, T1g, T2g, Pg = L[idx], T1[idx], T2[idx], P[idx]
+        fail = np.full(idx.size, OK, dtype=np.int8)
+        msg = np.full(idx.size, "", dtype=object)
+        cond = np.full(idx.size, np.nan)
+        # U-joint singularity on the legs the method uses, then the ranges (as solve)
+        for i in legs0 or ():
+            if has_t2[i]:
+                sing = (np.abs(T2g[:, i]) > math.pi / 2 - Mth.T2_SINGULAR) & (fail == OK)
+                for r in np.nonzero(sing)[0]:
+                    msg[r] = f"leg {i + 1}: |t2| = {math.degrees(abs(T2g[r, i])):.3f} deg is at the U-joint singularity (90 deg): t1 carries no information"
+                fail[sing] = DEGENERATE
+                cond[sing] = np.inf
+        _ranges_b(C, Lg, T1g, T2g, Pg, has_t1, has_t2, fail, msg)
+        meas = _measured(lay, Lg, Pg, T1g, T2g)
+        if residuals and keys.shape[0] == 1:
+            res_arr = np.full((N, lay.n), np.nan)
+            out.residual_names = lay.names  # type: ignore[attr-defined]
+        live = np.nonzero(fail == OK)[0]
+        if meth == "lengths_only":
+            _batch_newton(C, geometry, lay, meas, prior, idx, live, fail, msg, cond, out, tol=S.NEWTON_TOL)
+        elif live.size:
+            a, b_, c_, d_ = Lg[live], T1g[live], T2g[live], Pg[live]
+            if meth == "four_angles":
+                cf = _cf_four(C, geometry, lay, a, b_, c_, legs0[0], legs0[1])  # type: ignore[index]
+            elif meth == "six_angles":
+                cf = _cf_six(C, geometry, lay, a, b_, c_, legs0[0], legs0[1], legs0[2])  # type: ignore[index]
+            elif meth == "three_angles":
+                cf = _cf_three(C, geometry, lay, a, b_, c_, legs0[0], legs0[1])  # type: ignore[index]
+            else:
+                cf = _cf_passive(C, geometry, lay, a, d_)
+            fail[live] = cf.fail
+            msg[live] = np.where(cf.fail != OK, cf.message, msg[live])
+            cond[live] = cf.condition
+            sub = np.full((live.size, lay.n), np.nan) if res_arr is not None else None
+            if np.any(cf.fail == OK):
+                r = _select_b(C, geometry, lay, meas[live], cf, refine, max_iterations, tol, sub)
+                rows = idx[live[r["rows"]]]
+                out.position[rows] = r["p"]
+                out.quaternion[rows] = matrix_to_quat(r["R"])
+                out.status[rows] = r["status"]
+                out.cost[rows] = r["cost"]
+                out.iterations[rows] = r["iterations"]
+                out.refined[rows] = r["refined"]
+                out.worst[rows] = r["worst"]
+                out.n_candidates[rows] = r["n_candidates"]
+                alt_ok = np.all(np.isfinite(r["alt_p"]), axis=1)
+                out.alt_position[rows[alt_ok]] = r["alt_p"][alt_ok]
+                if np.any(alt_ok):
+                    out.alt_quaternion[rows[alt_ok]] = matrix_to_quat(r["alt_R"][alt_ok])
+            if res_arr is not None and sub is not None:
+                res_arr[idx[live]] = sub
+        out.condition[idx] = cond
+        failed = np.nonzero(fail != OK)[0]
+        out.status[idx[failed]] = fail[failed]
+        for r in failed:
+            out.messages[int(idx[r])] = str(msg[r])
+    if res_arr is not None:
+        out.residuals = res_arr  # type: ignore[attr-defined]
+    return out
+
+
+def _obs_from_row(L: Array, t1: Array, t2: Array, P: Array, npg: int) -> K.Obs:
+    ang = {i + 1: (float(t1[i]), float(t2[i]) if np.isfinite(t2[i]) else None) for i in range(6) if np.isfinite(t1[i])}
+    return K.Obs(Measurement(tuple(L), ang, tuple(P)), npg)
+
+
+def _ranges_b(C: K.Consts, L: Array, T1: Array, T2: Array, P: Array, has_t1: list[bool], has_t2: list[bool], fail: np.ndarray, msg: np.ndarray) -> None:
+    allL = np.concatenate([L, P], axis=1)
+    for k in range(allL.shape[1]):
+        lo, hi = C.len_range[k]
+        out = ~((allL[:, k] >= lo) & (allL[:, k] <= hi)) & (fail == OK)
+        for r in np.nonzero(out)[0]:
+            msg[r] = f"L{k + 1} = {allL[r, k]:.9g} m is outside the leg's range [{lo:g}, {hi:g}] m"
+        fail[out] = NO_SOLUTION
+    for i in range(6):
+        if has_t1[i]:
+            lo, hi = C.t1_range[i]
+            out = ~((T1[:, i] >= lo) & (T1[:, i] <= hi)) & (fail == OK)
+            for r in np.nonzero(out)[0]:
+                msg[r] = f"t1_{i + 1} = {T1[r, i]:.9g} rad is outside the encoder range [{lo:g}, {hi:g}] rad"
+            fail[out] = NO_SOLUTION
+        if has_t2[i]:
+            lo, hi = C.t2_range[i]
+            out = ~((T2[:, i] >= lo) & (T2[:, i] <= hi)) & (fail == OK)
+            for r in np.nonzero(out)[0]:
+                msg[r] = f"t2_{i + 1} = {T2[r, i]:.9g} rad is outside the encoder range [{lo:g}, {hi:g}] rad"
+            fail[out] = NO_SOLUTION
+
+
+def _batch_newton(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, prior: Pose | tuple[Array, Array] | None, idx: np.ndarray, live: np.ndarray, fail: np.ndarray, msg: np.ndarray, cond: Array, out: BatchSolution, tol: float) -> None:
+    n = idx.size
+    if prior is None:
+        p0 = np.tile(G.home_position, (n, 1))
+        R0 = np.tile(quat_to_matrix(G.home_quaternion), (n, 1, 1))
+    elif isinstance(prior, Pose):
+        p0 = np.tile(prior.position, (n, 1))
+        R0 = np.tile(prior.rotation, (n, 1, 1))
+    else:
+        p0 = np.asarray(prior[0], dtype=float)[idx]
+        R0 = quat_to_matrix(np.asarray(prior[1], dtype=float)[idx])
+    if live.size == 0:
+        return
+    r = _newton_b(C, G, lay, meas[live], p0[live], R0[live], tol, S.NEWTON_MAX_ITERATIONS)
+    rows = idx[live]
+    oc = r["outcome"]
+    cond[live] = r["condition"]
+    out.iterations[rows] = r["iterations"]
+    conv = oc == 1
+    fail[live[oc == 3]] = DEGENERATE
+    fail[live[(oc == 2) | (oc == 0)]] = NO_SOLUTION
+    for k in np.nonzero(~conv)[0]:
+        msg[live[k]] = {0: "capped", 2: "diverged", 3: "singular"}[int(oc[k])]
+    cr = rows[conv]
+    if cr.size == 0:
+        return
+    q = matrix_to_quat(r["R"][conv])
+    Rq = quat_to_matrix(q)  # the single form evaluates residuals at the published (quaternion) pose
+    res = _weighted_residuals(lay, meas[live[conv]], _predict(C, G, lay, r["p"][conv], Rq, False)[0])
+    dof = lay.n - 6
+    chi2 = _dot(res[:, 6:], res[:, 6:])
+    T = K.chi2_threshold(dof)
+    incons = (dof > 0) & (chi2 > T)
+    out.position[cr] = r["p"][conv]
+    out.quaternion[cr] = q
+    out.status[cr] = np.where(incons, INCONSISTENT, UNIQUE)
+    out.cost[cr] = chi2 / dof if dof > 0 else 0.0
+    out.n_candidates[cr] = 1
+    if np.any(incons):
+        names = np.array(lay.names, dtype=object)
+        w = names[6 + np.argmax(np.abs(res[:, 6:]), axis=1)]
+        out.worst[cr[incons]] = w[incons]
