@@ -130,25 +130,40 @@ def fig3_sweep(config: Any, draws: int = 20) -> dict[str, Any]:
         inside = pos_side & (misfit < accuracy.FIT_SIGMAS * sB)
         width = float(np.max(dys[inside])) if np.any(inside) else 0.0
         half[str(b)] = {"sigma_B_m": sB, "dy_m": width}
-    solver_amb: dict[str, float] = {}
+    solver_amb: dict[str, dict[str, float]] = {}
     try:
         from . import solve  # noqa: F401
 
         have_solver = True
     except ImportError:
         have_solver = False
+    check_dys = (0.0, 3e-6, 1e-5, 3e-5, 1e-4, 3e-4, 1e-3, 1e-2)
     if have_solver:
         rng = np.random.default_rng([config.seed, 4])
-        bits = g.sensors.encoder_bits
         enc = {1: ("t1", "t2"), 2: ("t1", "t2")}
-        model = config.noise(g, bits, enc)
-        for dy in (0.0, 1e-5, 1e-4, 1e-3, 1e-2):
-            p = np.repeat((g.home_position + [0.0, dy - 0.2, 0.0])[None], draws, axis=0)
-            q = np.repeat(g.home_quaternion[None], draws, axis=0)
-            noisy = apply_noise_batch(inverse_kinematics_batch(g, p, q), model, rng)
-            res = accuracy.solve_many(g, "four_angles", noisy, enc, refine=True)
-            solver_amb[f"{dy:g}"] = float(np.mean(res.status == 1))
-    summary = {"geometry": g.name, "half_width_m": half, "solver_ambiguous": solver_amb, "slope": float(np.median(misfit[dys > 1e-6] / dys[dys > 1e-6]))}
+        for b in config.bits:
+            model = config.noise(g, b, enc)
+            gm = accuracy.matched_geometry(g, model)
+            row: dict[str, float] = {}
+            for dy in check_dys:
+                p = np.repeat((g.home_position + [0.0, dy - 0.2, 0.0])[None], draws, axis=0)
+                q = np.repeat(g.home_quaternion[None], draws, axis=0)
+                noisy = apply_noise_batch(inverse_kinematics_batch(g, p, q), model, rng)
+                res = accuracy.solve_many(gm, "four_angles", noisy, enc, refine=True)
+                row[f"{dy:g}"] = float(np.mean(res.status == 1))
+            solver_amb[str(b)] = row
+    # The solver's own answer: the largest checked dy still reported ambiguous by half the draws.
+    solver_width = {
+        b: {"dy_m": max((float(k) for k, v in row.items() if v >= 0.5), default=0.0), "sigma_B_m": half[b]["sigma_B_m"]} for b, row in solver_amb.items()
+    }
+    summary = {
+        "geometry": g.name,
+        "half_width_m": half,
+        "solver_half_width_m": solver_width,
+        "solver_ambiguous": solver_amb,
+        "solver_draws": draws,
+        "slope": float(np.median(misfit[dys > 1e-6] / dys[dys > 1e-6])),
+    }
     return {"dys": dys, "misfit": misfit, "rho": rho, "sigma_L": sigma_L, "summary": summary, "bits": list(config.bits)}
 
 

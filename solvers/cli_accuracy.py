@@ -262,19 +262,28 @@ def markdown(result: dict[str, Any]) -> str:
             lines.append(f"| {name} | {e['misfit_m']['min']:.3g} | {e['misfit_m']['p1']:.3g} | {cells} |")
     sw = result.get("fig3_sweep")
     if sw:
+        amb = sw.get("solver_ambiguous") or {}
+        dys = list(next(iter(amb.values())).keys()) if amb else []
         lines += [
             "",
-            "Fig. 3 special geometry: pose family shifted by dy off the special plane; four sensors cannot tell the twins apart "
-            "while the runner-up margin < 3 sigma_B:",
+            f"Fig. 3 special geometry (fig3-exception shifted so that B1, B2 sit dy off the special plane; dy = 0 is the twin family). "
+            f"Runner-up misfit = {sw['slope']:.3g} x abs(dy). Geometric bound: abs(dy) below which the runner-up misfit < 3 sigma_B; "
+            f"then the fraction of {sw.get('solver_draws', '?')} noisy four_angles solves that the solver reports `ambiguous`, per dy (m):",
             "",
-            "| bits | sigma_B (m) | ambiguous while abs(dy) < (m) |",
-            "| --- | ---: | ---: |",
+            "| bits | sigma_B (m) | misfit < 3 sigma_B while abs(dy) < (m) | " + " | ".join(f"dy={d}" for d in dys) + " |",
+            "| --- | ---: | ---: | " + " | ".join("---:" for _ in dys) + " |",
         ]
         for b, e in sw["half_width_m"].items():
-            lines.append(f"| {b} | {e['sigma_B_m']:.3g} | {e['dy_m']:.3g} |")
-        if sw.get("solver_ambiguous"):
+            cells = " | ".join(f"{amb[b][d]:.2f}" for d in dys) if b in amb else ""
+            lines.append(f"| {b} | {e['sigma_B_m']:.3g} | {e['dy_m']:.3g} | {cells} |")
+        sol_w = sw.get("solver_half_width_m") or {}
+        if sol_w:
             lines.append("")
-            lines.append("Solver check (four_angles with noise, fraction reported ambiguous per dy): " + ", ".join(f"dy={k}: {v:.2f}" for k, v in sw["solver_ambiguous"].items()))
+            lines.append(
+                "The solver calls it ambiguous up to abs(dy) = "
+                + ", ".join(f"{w['dy_m']:.3g} m ({w['dy_m'] / w['sigma_B_m']:.2g} sigma_B) at {b} bits" for b, w in sol_w.items())
+                + ": what decides is the distance to the twin family in units of the encoder-located joint's noise, not the length misfit."
+            )
     p2 = result.get("prop2")
     if p2:
         cen = p2["census"]
@@ -286,7 +295,7 @@ def markdown(result: dict[str, Any]) -> str:
             f"{cen['both_fit']} with both candidates within {cen['sigma_multiple']:g} sigma_B at {p2['bits']} bits; "
             f"closest approach {cen['closest']['min_misfit_m']:.3g} m ({cen['closest']['min_margin_sigma']:.3g} sigma_B) on {cen['closest']['geometry']}." if cen.get("closest") else "- Census: no geometry could run three_angles.",
         ]
-        for key, label in (("mirror_twin", "Constructed mirror twin"), ("general_twin", "Exact twin of a general geometry")):
+        for key, label in (("mirror_twin", "Constructed mirror twin"), ("general_twin", "Exact twin found by search")):
             t = p2.get(key)
             if t:
                 lines.append(
