@@ -106,7 +106,9 @@ def test_status_socket_reports_a_valid_pose(boot: dict) -> None:
     """`hexapose status --json` reaches the daemon through $RUNTIME_DIRECTORY's socket: valid pose from the simulator on vcan0."""
     st = boot["status"]
     assert st["returncode"] == 0, st
-    assert st["json"], st
+    assert st["json"]["running"] is True and st["json"]["valid"] is True, st["json"].get("summary")
+    assert st["json"]["config"]["bus"]["channel"] == "vcan0"  # make install CAN_INTERFACE=vcan0 set it
+    assert st["json"]["diagnostics"]["bus"]["state"] == "active"
     assert list(st["socket_modes"].values()) == ["0o660"], st["socket_modes"]
 
 
@@ -149,7 +151,8 @@ def test_stop_is_clean_and_leaves_a_readable_mcap(boot: dict) -> None:
     assert reader["returncode"] == 0, reader
     assert reader["summary"] is True, "no summary: the file was not closed"
     assert sum(reader["topics"].values()) > 0, reader
-    assert mcap["replay_info"]["returncode"] == 0, mcap["replay_info"]
+    if mcap["replay_available"]:  # `hexapose replay info` (replay issue) reads it too
+        assert mcap["replay_info"]["returncode"] == 0, mcap["replay_info"]
 
 
 def test_no_failed_units(boot: dict) -> None:

@@ -369,12 +369,18 @@ def run_all(standin: bool = False, cache: Path = DEFAULT_CACHE, fresh: bool | No
     """Build (or reuse) the root filesystem, install hexapose, boot: (result, step timings in s)."""
     timings: dict[str, float] = {}
     t0 = time.monotonic()
+    if fresh is None:
+        fresh = os.environ.get("CI") == "true"
     root = ensure_base(cache, fresh)
     timings["rootfs_s"] = time.monotonic() - t0
-    with locked(root.parent / "boot.lock"):
-        timings["install_s"] = install_hexapose(root)
-        prepare_boot(root, standin=standin)
-        result = boot(root)
+    try:
+        with locked(root.parent / "boot.lock"):
+            timings["install_s"] = install_hexapose(root)
+            prepare_boot(root, standin=standin)
+            result = boot(root)
+    finally:
+        if fresh:  # built afresh (CI) in a temporary directory: do not leave 400 MB behind
+            shutil.rmtree(root.parent, ignore_errors=True)
     timings["boot_wall_s"] = result.boot_wall_s
     timings["total_s"] = time.monotonic() - t0
     return result, timings

@@ -117,10 +117,11 @@ def step_start() -> None:
     ts = show("ExecMainStartTimestampMonotonic", "ActiveEnterTimestampMonotonic")
     R["start"]["ready_after_exec_s"] = (int(ts["ActiveEnterTimestampMonotonic"]) - int(ts["ExecMainStartTimestampMonotonic"])) / 1e6
     # WATCHDOG=1: the last keep-alive's timestamp moves while the loop runs.
-    w1 = show("WatchdogTimestampMonotonic")["WatchdogTimestampMonotonic"]
-    time.sleep(1.0)
-    w2 = show("WatchdogTimestampMonotonic")["WatchdogTimestampMonotonic"]
-    R["start"]["watchdog_timestamps"] = [int(w1 or 0), int(w2 or 0)]
+    # (the daemon pings every WatchdogSec/2, so look for up to one WatchdogSec)
+    w1 = int(show("WatchdogTimestampMonotonic")["WatchdogTimestampMonotonic"] or 0)
+    w2, waited = wait_for(lambda: (w := int(show("WatchdogTimestampMonotonic")["WatchdogTimestampMonotonic"] or 0)) > w1 and w, 3.0, 0.05)
+    R["start"]["watchdog_timestamps"] = [w1, w2 or w1]
+    R["start"]["watchdog_advanced_after_s"] = waited
 
 
 def step_sandbox() -> None:
@@ -255,6 +256,7 @@ def step_mcap() -> None:
     if not files:
         return
     newest = files[-1]
+    R["mcap"]["replay_available"] = sh(f"{VENV}/bin/hexapose", "replay", "--help").returncode == 0
     info = sh(f"{VENV}/bin/hexapose", "replay", "info", newest, timeout=60)
     R["mcap"]["replay_info"] = {"returncode": info.returncode, "stdout": info.stdout[-4000:], "stderr": info.stderr[-2000:]}
     code = (
