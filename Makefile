@@ -6,7 +6,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 SOURCES := pyproject.toml $(shell find solvers daemon replay dbc -type f \( -name '*.py' -o -name '*.toml' -o -name '*.dbc' -o -name '*.json' \) 2>/dev/null)
 
-.PHONY: test test-host test-vcan demo install-dev bench clean install install-venv install-files install-units install-config
+.PHONY: test test-systemd test-host test-vcan demo install-dev bench clean install install-venv install-files install-units install-config
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,11 @@ $(VENV)/.installed: $(VENV)/bin/python $(SOURCES)
 test: $(VENV)/.installed
 	$(PY) -m pytest -q -m "not vcan and not uml_systemd" tests
 	$(PY) tests/harness/run_vcan.py
+	$(PY) -m pytest -q -m uml_systemd tests
+
+## test-systemd: only the boot test (systemd as PID 1 in UML running hexapose.service; root, ~1-3 min)
+test-systemd: $(VENV)/.installed
+	$(PY) -m pytest -q -m uml_systemd tests
 
 test-host: $(VENV)/.installed
 	$(PY) -m pytest -q -m "not vcan and not uml_systemd" tests

@@ -14,8 +14,9 @@
  * buffer and hands UML its prefix; a short SETREGSET overlays UML's (possibly
  * modified) prefix on that side buffer and writes the full size.  So no
  * register state is lost or mixed between guest threads.  Every other ptrace
- * call goes to glibc unchanged.  Built and used by tests/harness/uml_systemd.py
- * only when the host needs it.
+ * call goes to glibc unchanged, and on hosts whose XSAVE size matches UML's
+ * every call passes straight through.  Built at run time by
+ * tests/harness/run_vcan.py and tests/harness/uml_systemd.py.
  */
 #define _GNU_SOURCE
 #include <dlfcn.h>
