@@ -1,0 +1,66 @@
+"""The real daemon records (virtual bus on the host, SocketCAN vcan0 in UML); replay re-solves identically."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from hexapose.daemon.codec import Codec
+from hexapose.daemon.run import Daemon
+from hexapose.daemon.sim import Simulator
+from hexapose.replay import format as fmt
+from hexapose.replay.info import log_info
+from hexapose.replay.logread import Log
+from hexapose.replay.recorder import log_files
+from hexapose.replay.resolve import resolve
+from hexapose.solvers import Geometry
+
+from daemon_support import DaemonThread, channel_name, make_config
+
+
+def _record(tmp_path: Path, interface: str, channel: str, rate: float, samples: int) -> tuple[Path, int, int]:
+    cfg = make_config(channel, bus={"interface": interface}, loop={"rate_hz": rate}, recording={"enabled": True, "directory": str(tmp_path)})
+    g = Geometry.example("general-6-6")
+    thread = DaemonThread(cfg, recorder="config", **({} if interface == "virtual" else {"bus_factory": lambda: can.Bus(interface="socketcan", channel=channel)}))
+    with thread:
+        bus = can.Bus(interface=interface, channel=channel)
+        try:
+            sim = Simulator(g, Codec.from_dbc(), bus, rate_hz=rate, seed=11)
+            stats = sim.run(samples=samples)
+        finally:
+            bus.shutdown()
+        time.sleep(0.3)  # let the daemon take in the last frames
+        rec_state = thread.daemon.recorder.state()
+    assert rec_state["dropped"] == 0, rec_state
+    files = log_files(tmp_path)
+    assert len(files) == 1
+    return files[0], stats.frames_sent, stats.samples
+
+
+def _check(path: Path, frames_sent: int) -> None:
+    with Log(path) as log:
+        info = log_info(log)
+        assert info["finished"]
+        assert info["topics"][fmt.TOPIC_RX]["count"] == frames_sent  # everything sent was recorded
+        assert info["topics"][fmt.TOPIC_TX]["count"] > 0
+        assert info["topics"][fmt.TOPIC_SOLUTION]["count"] > 0
+        rep = resolve(log)
+    assert rep.unmatched == 0 and rep.inputs_identical
+    assert len(rep.matched) == info["topics"][fmt.TOPIC_SAMPLE_SET]["count"] > 10
+    d = rep.differences()
+    assert d["compared"] == len(rep.matched)
+    assert max(d["per_axis"].values()) <= 1e-12 and d["status_differs"] == 0
+
+
+def test_daemon_on_virtual_bus_then_replay_solve(tmp_path: Path) -> None:
+    path, sent, _ = _record(tmp_path, "virtual", channel_name(), 200.0, 300)
+    _check(path, sent)
+
+
+@pytest.mark.vcan
+def test_daemon_on_vcan_then_replay_solve(tmp_path: Path, vcan_channel: str) -> None:
+    path, sent, _ = _record(tmp_path, "socketcan", vcan_channel, 50.0, 100)
+    _check(path, sent)
