@@ -503,7 +503,7 @@ class Daemon:
             self._fresh = False
             state, out = step(state, (), now)
             t_send = self._send(out.messages)
-            if out.fresh and out.valid and math.isfinite(out.newest_rx):
+            if out.fresh and math.isfinite(out.newest_rx):
                 d.latency.push(t_send - out.newest_rx)
             if self._last_tick_start == self._last_tick_start:  # not NaN
                 d.jitter.push(abs(now - self._last_tick_start - T))

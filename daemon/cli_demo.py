@@ -1,0 +1,376 @@
+"""`hexapose demo`: the simulator and the daemon together, no CAN hardware needed.
+
+The simulator (``hexapose.daemon.sim``) runs on its own thread and sends the
+sensor frames of a moving platform on python-can's in-process ``virtual``
+interface (or on a real SocketCAN channel: ``--interface socketcan --channel
+vcan0``); the daemon runs in the main thread exactly as ``hexapose run`` does
+(same loop, same codec, solver, recorder); a consumer thread decodes the pose
+frames the daemon publishes and compares them with the simulator's ground
+truth.  A live status line, then a summary: rate achieved, deadline misses,
+latency p50/p99, pose error (p50/p99/max, um and urad), the log file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from hexapose.solvers import Geometry
+from hexapose.solvers.errors import HexaposeError
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("demo", help="simulator + daemon on a virtual CAN bus: live status, then accuracy/latency summary")
+    p.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds of motion (default 10)")
+    p.add_argument("--rate", type=float, default=500.0, metavar="HZ", help="sensor and loop rate (default 500)")
+    p.add_argument("--interface", default="virtual", help="python-can interface (default virtual; or socketcan)")
+    p.add_argument("--channel", default=None, help="channel (default: a private virtual channel; vcan0 for socketcan)")
+    p.add_argument("--fd", action="store_true", help="CAN FD profile (hexapose_fd.dbc)")
+    p.add_argument("--geometry", default="general-6-6", metavar="NAME|FILE", help="shipped example name or geometry TOML (default general-6-6)")
+    p.add_argument("--trajectory", default="sine", choices=["sine", "random", "static"], help="simulated motion (default sine)")
+    p.add_argument("--amplitude", type=float, default=0.5, metavar="SCALE", help="fraction of the workspace half-widths (default 0.5)")
+    p.add_argument("--method", default="auto", help="solver method (default auto)")
+    p.add_argument("--fault", action="append", default=[], metavar="KEY=VALUE", help="simulator fault, as `hexapose sim --fault` (repeatable)")
+    p.add_argument("--logs", type=Path, default=None, metavar="DIR", help="recording directory (default ./logs)")
+    p.add_argument("--no-record", action="store_true", help="run without the MCAP recorder")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.set_defaults(func=_do_demo)
+
+
+# ----------------------------------------------------------------------------- the demo as a library
+
+
+class PoseChecker(threading.Thread):
+    """Consumer side: decode the daemon's pose frames from the bus and compare with the truth.
+
+    truth: sample counter -> (position, quaternion) filled by the simulator thread.
+    """
+
+    def __init__(self, bus: can.BusABC, codec: Any, truth: dict[int, tuple[np.ndarray, np.ndarray]]):
+        super().__init__(daemon=True, name="hexapose-demo-consumer")
+        from .codec import PoseAssembler
+
+        self.bus = bus
+        self.assembler = PoseAssembler(codec)
+        self.truth = truth
+        self.pos_err: list[float] = []
+        self.rot_err: list[float] = []
+        self.reports = 0
+        self.valid = 0
+        self.invalid_status: dict[str, int] = {}
+        self.worst: dict[str, int] = {}
+        self.unmatched = 0
+        self.halt = threading.Event()
+
+    def run(self) -> None:
+        while not self.halt.is_set():
+            try:
+                msg = self.bus.recv(0.05)
+            except (can.CanError, OSError):
+                time.sleep(0.05)
+                continue
+            if msg is None:
+                continue
+            r = self.assembler.feed(msg)
+            if r is None:
+                continue
+            self.reports += 1
+            if not r.valid or r.position is None or r.quaternion is None:
+                self.invalid_status[r.status] = self.invalid_status.get(r.status, 0) + 1
+                if r.worst:
+                    self.worst[r.worst] = self.worst.get(r.worst, 0) + 1
+                continue
+            self.valid += 1
+            t = self.truth.get(r.input_sample)
+            if t is None:
+                self.unmatched += 1
+                continue
+            p, q = t
+            self.pos_err.append(float(np.linalg.norm(np.asarray(r.position) - p)))
+            self.rot_err.append(_quat_angle(np.asarray(r.quaternion), q))
+
+
+def _quat_angle(a: np.ndarray, b: np.ndarray) -> float:
+    """Rotation angle (rad) between two unit quaternions (w, x, y, z)."""
+    a = a / np.linalg.norm(a)
+    d = abs(float(np.dot(a, b)))
+    # 2 asin(|a x b|-ish): numerically better than 2 acos(d) for small angles
+    return float(2.0 * math.atan2(math.sqrt(max(0.0, 1.0 - min(1.0, d * d))), d))
+
+
+def send_only(bus: can.BusABC) -> None:
+    """On python-can's ``virtual`` interface, stop delivering frames to `bus` (it only sends).
+
+    Every virtual bus instance gets a deep copy of every frame sent on its channel;
+    a sender that never reads (the simulator) would grow its queue without bound
+    and cost the other senders a copy per frame.  No-op on other interfaces.
+    """
+    from can.interfaces import virtual
+
+    if isinstance(bus, virtual.VirtualBus):
+        with virtual.channels_lock:
+            if bus.queue in bus.channel:
+                bus.channel.remove(bus.queue)
+            bus.channel_id_detached = True  # type: ignore[attr-defined]
+
+
+def shutdown_bus(bus: can.BusABC) -> None:
+    """Shut down a bus, re-attaching a :func:`send_only` virtual bus first (python-can removes its queue)."""
+    from can.interfaces import virtual
+
+    if isinstance(bus, virtual.VirtualBus) and getattr(bus, "channel_id_detached", False):
+        with virtual.channels_lock:
+            if bus.queue not in bus.channel:
+                bus.channel.append(bus.queue)
+    bus.shutdown()
+
+
+def _pct(v: list[float], scale: float) -> dict[str, float | None]:
+    if not v:
+        return {"p50": None, "p99": None, "max": None, "n": 0}
+    a = np.asarray(v) * scale
+    p50, p99 = np.percentile(a, [50, 99])
+    return {"p50": float(p50), "p99": float(p99), "max": float(a.max()), "n": int(a.size)}
+
+
+def run_demo(
+    *,
+    duration: float = 10.0,
+    rate: float = 500.0,
+    interface: str = "virtual",
+    channel: str | None = None,
+    fd: bool = False,
+    geometry: str = "general-6-6",
+    trajectory: str = "sine",
+    amplitude: float = 0.5,
+    method: str = "auto",
+    faults: list[str] | None = None,
+    record: bool = True,
+    logs: Path | None = None,
+    live: Any = None,
+    config_overrides: dict[str, dict[str, Any]] | None = None,
+) -> dict[str, Any]:
+    """Run simulator + daemon for `duration` s; return the summary dict (see :func:`format_summary`).
+
+    live: optional callable(str) given the status line about twice a second.
+    """
+    from .codec import Codec
+    from .config import config_from_dict
+    from .run import Daemon
+    from .sim import Faults, Simulator, make_trajectory
+
+    if interface == "virtual" and channel is None:
+        channel = f"hexapose-demo-{os.getpid()}"
+    if interface == "socketcan" and channel is None:
+        channel = "vcan0"
+    gpath = Path(geometry)
+    gtable = {"file": str(gpath.resolve())} if gpath.suffix == ".toml" or gpath.exists() else {"example": geometry}
+    notes: list[str] = []
+    rec_on = record
+    if record:
+        try:
+            import hexapose.replay.recorder  # noqa: F401
+        except ImportError:
+            rec_on = False
+            notes.append("recording off: hexapose.replay.recorder is not installed")
+    data: dict[str, Any] = {
+        "bus": {"interface": interface, "channel": channel, "fd": fd},
+        "geometry": gtable,
+        "solver": {"method": method},
+        "loop": {"rate_hz": rate},
+        "recording": {"enabled": rec_on, "directory": str(logs or Path("logs"))},
+        "status": {"enabled": False},
+    }
+    for sec, vals in (config_overrides or {}).items():
+        data.setdefault(sec, {}).update(vals)
+    config = config_from_dict(data, source="<demo>", base_dir=Path.cwd())
+    g: Geometry = config.geometry.geometry
+
+    from .bus import open_bus
+
+    sim_bus = open_bus(interface=interface, channel=channel, fd=fd)
+    send_only(sim_bus)
+    consumer_bus = open_bus(interface=interface, channel=channel, fd=fd, can_filters=None)
+    truth: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    sim = Simulator(
+        g,
+        Codec.from_dbc(config.bus.dbc, fd=fd),
+        sim_bus,
+        make_trajectory(trajectory, g, scale=amplitude),
+        rate_hz=rate,
+        faults=Faults.parse(faults or []),
+    )
+    generate = sim.generate_sample
+
+    def generate_and_remember(k: int) -> Any:
+        s = generate(k)
+        truth[s.counter] = (np.asarray(s.position, dtype=float), np.asarray(s.quaternion, dtype=float))
+        return s
+
+    sim.generate_sample = generate_and_remember  # type: ignore[method-assign]
+    checker = PoseChecker(consumer_bus, Codec.from_dbc(config.bus.dbc, fd=fd), truth)
+    daemon = Daemon(config)
+    stop_live = threading.Event()
+
+    def live_loop() -> None:
+        while not stop_live.wait(0.5):
+            if live is not None and daemon.ready.is_set():
+                err = f"; error p50 {np.median(checker.pos_err[-500:]) * 1e6:.2f} um" if checker.pos_err else ""
+                live(daemon.one_line() + err)
+
+    printer = threading.Thread(target=live_loop, daemon=True, name="hexapose-demo-live")
+    sim_cpu: dict[str, float] = {}
+    sim_thread_body = sim.run
+
+    def sim_run(duration: float | None = None, samples: int | None = None) -> Any:
+        c0 = time.thread_time()
+        try:
+            return sim_thread_body(duration, samples)
+        finally:
+            sim_cpu["s"] = time.thread_time() - c0
+
+    sim.run = sim_run  # type: ignore[method-assign]
+    try:
+        checker.start()
+        printer.start()
+        def drive() -> None:
+            # the simulator starts once the daemon is ready; the daemon stops right after the
+            # simulator's last sample has been solved (or early on Ctrl-C, which stops both)
+            if not daemon.ready.wait(30):
+                return
+            sim.start(duration=duration)
+            sim.join()
+            time.sleep(3 * config.loop.period)
+            daemon.request_stop("demo finished")
+
+        driver = threading.Thread(target=drive, daemon=True, name="hexapose-demo-driver")
+        driver.start()
+        cpu0 = time.process_time()
+        wall0 = time.monotonic()
+        daemon.run(duration=duration + 30.0)
+        wall = time.monotonic() - wall0
+        cpu = time.process_time() - cpu0
+        stats = sim.stop()
+    finally:
+        stop_live.set()
+        checker.halt.set()
+        checker.join(2)
+        if sim.running:
+            sim.stop()
+        shutdown_bus(sim_bus)
+        consumer_bus.shutdown()
+    d = daemon.diagnostics()
+    rec = daemon.recorder.state() if daemon.recorder is not None else {"state": "off"}
+    files = daemon.recorder.files if daemon.recorder is not None else []
+    return {
+        "transport": f"{interface}:{channel}{' (FD)' if fd else ''}",
+        "rate_hz": rate,
+        "duration_s": wall,
+        "ticks": d["ticks"],
+        "rate_achieved_hz": daemon.state.diag.ticks / daemon.loop_wall if daemon.loop_wall else 0.0,
+        "deadline_misses": d["deadline_misses"],
+        "skipped_slots": d["skipped_slots"],
+        "status_counts": d["status_counts"],
+        "latency_ms": d["latency_ms"],
+        "solve_time_ms": d["solve_time_ms"],
+        "tick_cpu_ms": d["tick_cpu_ms"],
+        "loop_cpu_percent": 100.0 * daemon.loop_cpu / daemon.loop_wall if daemon.loop_wall else 0.0,
+        "process_cpu_percent": 100.0 * cpu / wall if wall else 0.0,
+        "sim_cpu_s": sim_cpu.get("s", math.nan),
+        "sim": stats.to_dict(),
+        "frames": d["frames"],
+        "pose_reports": checker.reports,
+        "valid_reports": checker.valid,
+        "invalid_reports": checker.invalid_status,
+        "worst": checker.worst,
+        "unmatched": checker.unmatched,
+        "position_error_um": _pct(checker.pos_err, 1e6),
+        "rotation_error_urad": _pct(checker.rot_err, 1e6),
+        "recorder": rec,
+        "log_files": files,
+        "geometry": g.name,
+        "method": method,
+        "notes": notes,
+    }
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    def f(x: Any, fmt: str = ".3f") -> str:
+        return "-" if x is None else format(x, fmt)
+
+    lat = s["latency_ms"]
+    pe, re_ = s["position_error_um"], s["rotation_error_urad"]
+    lines = [
+        f"hexapose demo: {s['duration_s']:.1f} s on {s['transport']}, geometry {s['geometry']}, method {s['method']}",
+        f"  loop        {s['ticks']} ticks, {s['rate_achieved_hz']:.1f} Hz achieved (target {s['rate_hz']:g}), "
+        f"{s['deadline_misses']} deadline misses, {s['skipped_slots']} skipped slots",
+        f"  statuses    " + ", ".join(f"{k} {v}" for k, v in sorted(s["status_counts"].items())),
+        f"  latency     p50 {f(lat['p50'])} ms, p99 {f(lat['p99'])} ms, max {f(lat['max'])} ms "
+        "(newest input frame received -> pose frames sent)",
+        f"  solve time  p50 {f(s['solve_time_ms']['p50'])} ms, p99 {f(s['solve_time_ms']['p99'])} ms; "
+        f"loop thread CPU {s['loop_cpu_percent']:.1f} % of one core",
+        f"  pose error  position p50 {f(pe['p50'], '.2f')} / p99 {f(pe['p99'], '.2f')} / max {f(pe['max'], '.2f')} um; "
+        f"rotation p50 {f(re_['p50'], '.2f')} / p99 {f(re_['p99'], '.2f')} / max {f(re_['max'], '.2f')} urad "
+        f"({pe['n']} published poses vs ground truth)",
+        f"  frames      {s['frames']['received']} received, {s['frames']['rejected']} rejected, {s['frames']['sent']} sent; "
+        f"simulator {s['sim']['samples']} samples",
+    ]
+    if s["invalid_reports"]:
+        lines.append("  invalid     " + ", ".join(f"{k} {v}" for k, v in sorted(s["invalid_reports"].items()))
+                     + (f"; worst measurement: " + ", ".join(f"{k} {v}" for k, v in sorted(s["worst"].items())) if s["worst"] else ""))
+    r = s["recorder"]
+    if r.get("state") == "off":
+        lines.append("  recording   off")
+    else:
+        files = s["log_files"]
+        lines.append(f"  recording   {r.get('state')}: {', '.join(files) or '-'} ({r.get('written', 0)} records, {r.get('dropped', 0)} dropped)")
+        if r.get("error"):
+            lines.append(f"  recording   error: {r['error']}")
+    for n in s["notes"]:
+        lines.append(f"  note        {n}")
+    return "\n".join(lines)
+
+
+def _do_demo(args: argparse.Namespace) -> int:
+    if args.duration <= 0:
+        raise HexaposeError("--duration must be > 0")
+    tty = sys.stdout.isatty()
+
+    def live(line: str) -> None:
+        if args.quiet:
+            return
+        if tty:
+            sys.stdout.write("\r\x1b[2K" + line[: os.get_terminal_size().columns - 1])
+        else:
+            sys.stdout.write(line + "\n")
+        sys.stdout.flush()
+
+    print(f"hexapose demo: simulator + daemon on {args.interface}, {args.rate:g} Hz, {args.duration:g} s (Ctrl-C stops early)")
+    summary = run_demo(
+        duration=args.duration,
+        rate=args.rate,
+        interface=args.interface,
+        channel=args.channel,
+        fd=args.fd,
+        geometry=args.geometry,
+        trajectory=args.trajectory,
+        amplitude=args.amplitude,
+        method=args.method,
+        faults=args.fault,
+        record=not args.no_record,
+        logs=args.logs,
+        live=live,
+    )
+    if tty and not args.quiet:
+        sys.stdout.write("\n")
+    print(format_summary(summary))
+    return 0
