@@ -163,6 +163,10 @@ def test_hexapose_run_signals_notify_and_clean_stop(tmp_path: Path) -> None:
             from hexapose.daemon.status import query
 
             doc = query(sock)
+            end = time.monotonic() + 10
+            while doc["last"] is None and time.monotonic() < end:  # READY comes just before the first tick
+                time.sleep(0.02)
+                doc = query(sock)
             assert doc["running"] and doc["last"]["status"] == "no_data" and doc["recorder"]["state"] == "recording"
             proc.send_signal(signal.SIGHUP)
             end = time.monotonic() + 10
