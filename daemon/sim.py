@@ -35,7 +35,6 @@ from __future__ import annotations
 import csv
 import heapq
 import io
-import json
 import logging
 import math
 import threading
@@ -559,8 +558,12 @@ class Simulator:
         if self._truth_csv is not None:
             self._truth_csv.writerow([s.sample, s.counter, f"{s.t:.9f}", f"{mono:.9f}", *(f"{x:.12g}" for x in s.position), *(f"{x:.12g}" for x in s.quaternion)])
         else:
-            self._truth_fh.write(json.dumps({"sample": s.sample, "counter": s.counter, "t": round(s.t, 9), "mono": round(mono, 9),
-                                             "position": [float(x) for x in s.position], "quaternion": [float(x) for x in s.quaternion]}) + "\n")
+            p, q = s.position, s.quaternion  # hand-formatted JSON: json.dumps costs ~4x more per sample
+            self._truth_fh.write(
+                f'{{"sample": {s.sample}, "counter": {s.counter}, "t": {round(s.t, 9)!r}, "mono": {round(mono, 9)!r}, '
+                f'"position": [{float(p[0])!r}, {float(p[1])!r}, {float(p[2])!r}], '
+                f'"quaternion": [{float(q[0])!r}, {float(q[1])!r}, {float(q[2])!r}, {float(q[3])!r}]}}\n'
+            )
 
     def _close_truth(self) -> None:
         if self._truth_fh is not None:
