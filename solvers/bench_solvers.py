@@ -11,7 +11,10 @@ Figures (see daemon/cli_bench.py for the format):
   note gives its mean iteration count.
 - ``Newton / four_angles refined``: ratio of the two medians, same run.
 - ``batch four_angles ...`` (poses/s): :func:`solve_batch` on N noisy samples,
-  closed form only and refined.
+  closed form only and refined, beside ``batch lengths_only Newton, warm
+  start`` on the same samples.
+Every closed-form figure names its Newton baseline (``baseline`` key, same
+geometry, same run), so ``hexapose bench`` prints the speed ratio beside it.
 """
 
 from __future__ import annotations
@@ -91,26 +94,16 @@ def run(quick: bool) -> list[dict[str, Any]]:
         ns = _time_calls(lambda m: solve(g, m, method), ms)
         med, p99 = _stats(ns)
         medians[method] = med
-        figs.append({"name": f"{method} refined (single)", "unit": "us", "median": med, "p99": p99, "n": n, "target": "<= 100" if method == "four_angles" else "", "note": g.name})
+        figs.append({"name": f"{method} refined (single)", "unit": "us", "median": med, "p99": p99, "n": n, "target": "<= 100" if method == "four_angles" else "", "note": g.name, "baseline": _newton_name(g)})
+        if method == "passive_legs":
+            figs.append(_newton_figure(g, ms, pos, q, n))
         if method == "four_angles":
             ns = _time_calls(lambda m: solve(g, m, method, refine=False), ms)
             med0, p990 = _stats(ns)
-            figs.append({"name": "four_angles closed form only (single)", "unit": "us", "median": med0, "p99": p990, "n": n, "note": g.name})
-            # Newton baseline on the same trajectory: warm start = previous tick's pose
-            lm = [Measurement(m.lengths) for m in ms]
-            prior = Pose(pos[0], q[0])
-            iters: list[int] = []
-            clock = time.perf_counter_ns
-            out = []
-            for m in lm:
-                t0 = clock()
-                s = newton(g, m, prior)
-                out.append(clock() - t0)
-                iters.append(s.iterations)
-                if s.pose is not None:
-                    prior = s.pose
-            medn, p99n = _stats(out)
-            figs.append({"name": "lengths_only Newton, warm start (single)", "unit": "us", "median": medn, "p99": p99n, "n": n, "note": f"{g.name}; mean {np.mean(iters):.2f} iterations to 1e-12 m"})
+            figs.append({"name": "four_angles closed form only (single)", "unit": "us", "median": med0, "p99": p990, "n": n, "note": g.name, "baseline": _newton_name(g)})
+            nf = _newton_figure(g, ms, pos, q, n)
+            figs.append(nf)
+            medn, p99n = nf["median"], nf["p99"]
             figs.append({"name": "Newton / four_angles refined (speed ratio)", "unit": "x", "median": medn / med, "p99": p99n / p99, "n": n, "target": ">= 3"})
     # batch
     pos = general.home_position + rng.uniform(-0.1, 0.1, (nb, 3))
@@ -134,5 +127,40 @@ def run(quick: bool) -> list[dict[str, Any]]:
             solve_batch(general, rd["lengths"], t1, t2, method="four_angles", refine=refine)
             best = min(best, time.perf_counter() - t0)
         rate = nb / best
-        figs.append({"name": f"batch four_angles {label}", "unit": "poses/s", "median": rate, "p99": rate, "n": nb, "target": ">= 1e6" if not refine else "", "note": "best of 3 runs"})
+        figs.append({"name": f"batch four_angles {label}", "unit": "poses/s", "median": rate, "p99": rate, "n": nb, "target": ">= 1e6" if not refine else "", "note": "best of 3 runs", "baseline": "batch lengths_only Newton, warm start"})
+    # The batch Newton baseline on the same samples: each warm-started from its
+    # true pose moved by one 1 kHz step (0.1 mm, 1 mrad), as a tracking loop would be.
+    from .accuracy import perturb_poses
+
+    prior = perturb_poses(pos, qb, (1e-4, 1e-3), rng)
+    best = math.inf
+    for _ in range(1 if quick else 3):
+        t0 = time.perf_counter()
+        solve_batch(general, rd["lengths"], method="lengths_only", prior=prior)
+        best = min(best, time.perf_counter() - t0)
+    rate = nb / best
+    figs.append({"name": "batch lengths_only Newton, warm start", "unit": "poses/s", "median": rate, "p99": rate, "n": nb, "note": "best of 3 runs; prior = truth moved by one 1 kHz step"})
     return figs
+
+
+def _newton_name(g: Geometry) -> str:
+    """Name of the Newton baseline figure measured on geometry g in this run."""
+    return "lengths_only Newton, warm start (single)" + ("" if g.name == "general-6-6" else f" [{g.name}]")
+
+
+def _newton_figure(g: Geometry, ms: list[Measurement], pos: np.ndarray, q: np.ndarray, n: int) -> dict[str, Any]:
+    """The lengths-only Newton baseline on the same trajectory: warm start = previous tick's pose."""
+    lm = [Measurement(m.lengths) for m in ms]
+    prior = Pose(pos[0], q[0])
+    iters: list[int] = []
+    clock = time.perf_counter_ns
+    out = []
+    for m in lm:
+        t0 = clock()
+        s = newton(g, m, prior)
+        out.append(clock() - t0)
+        iters.append(s.iterations)
+        if s.pose is not None:
+            prior = s.pose
+    medn, p99n = _stats(out)
+    return {"name": _newton_name(g), "unit": "us", "median": medn, "p99": p99n, "n": n, "note": f"{g.name}; mean {np.mean(iters):.2f} iterations to 1e-12 m"}
