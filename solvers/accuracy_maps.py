@@ -182,8 +182,8 @@ def plot_all(maps: dict[str, Any], sweep: dict[str, Any], out: Path, result: dic
         for name, m in maps[kind].items():
             fig, ax = plt.subplots(figsize=(5.5, 4.5))
             im = ax.imshow(np.log10(np.maximum(m, 1e-3)), origin="lower", extent=ext, aspect="auto", cmap="viridis")
-            cs = ax.contour(np.log10(np.maximum(m, 1e-3)), levels=[math.log10(3.0)], colors="r", origin="lower", extent=ext)
-            del cs
+            if np.nanmin(m) < 3.0 < np.nanmax(m):  # the margin = 3 line exists only where the map crosses it
+                ax.contour(np.log10(np.maximum(m, 1e-3)), levels=[math.log10(3.0)], colors="r", origin="lower", extent=ext)
             fig.colorbar(im, ax=ax, label="log10 runner-up margin (sigma_B)")
             ax.set_xlabel(xl)
             ax.set_ylabel(yl)

@@ -51,6 +51,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
     p.add_argument("--grid", type=int, default=25, help="points per side of the workspace maps (default 25)")
     p.add_argument("--census-geometries", type=int, default=40, help="random geometries in the Prop. 2 census (default 40)")
     p.add_argument("--census-poses", type=int, default=500, help="poses per geometry in the Prop. 2 census (default 500)")
+    p.add_argument("--twin-starts", type=int, default=8, help="Gauss-Newton starts of the exact Prop. 2 twin search (default 8; 0 = skip)")
     p.add_argument("--no-plots", action="store_true", help="do not draw PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=_do_accuracy)
@@ -151,7 +152,7 @@ def _do_accuracy(args: argparse.Namespace) -> int:
     say("Fig. 3 sweep")
     sweep = accuracy_maps.fig3_sweep(config)
     say("Prop. 2")
-    p2 = prop2.study(geometry, config, n_geometries=args.census_geometries, poses_per_geometry=args.census_poses)
+    p2 = prop2.study(geometry, config, n_geometries=args.census_geometries, poses_per_geometry=args.census_poses, twin_starts=max(0, args.twin_starts))
     result["machine"] = machine_info()
     result["machine"]["loaded"] = "timings measured while other jobs shared the machine unless re-measured"
     result["maps"] = maps["summary"]

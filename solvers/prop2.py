@@ -137,7 +137,7 @@ def census_geometries(geometry: Geometry, n: int, rng: np.random.Generator) -> l
     return out
 
 
-def study(geometry: Geometry, config: Any, *, n_geometries: int = 40, poses_per_geometry: int = 500) -> dict[str, Any]:
+def study(geometry: Geometry, config: Any, *, n_geometries: int = 40, poses_per_geometry: int = 500, twin_starts: int = 8) -> dict[str, Any]:
     """The whole Prop. 2 answer: census, constructed twin, exact general twin."""
     rng = np.random.default_rng([config.seed, 2])
     bits = geometry.sensors.encoder_bits
@@ -146,7 +146,7 @@ def study(geometry: Geometry, config: Any, *, n_geometries: int = 40, poses_per_
     census = accuracy.prop2_census(geoms, poses_per_geometry, rng, sigma, bits, None)
     mirror_g, mirror = mirror_example()
     target = geometry if accuracy.method_encoders(geometry, "three_angles") else Geometry.example("general-6-6")
-    general = general_twin(target, rng)
+    general = general_twin(target, rng, starts=twin_starts) if twin_starts > 0 else None
     summary = {"bits": bits, "census": census, "mirror_twin": mirror, "general_twin": general}
     return {"summary": summary, "mirror_geometry": mirror_g}
 

@@ -158,7 +158,7 @@ def test_cli_accuracy_writes_tables_and_json(tmp_path, capsys) -> None:  # type:
     out = tmp_path / "acc"
     rc = main([
         "accuracy", "--geometry", "general-6-6", "--samples", "12", "--bits", "12,17", "--timing-samples", "3",
-        "--grid", "4", "--census-geometries", "2", "--census-poses", "20", "--out", str(out), "--no-plots", "--quiet",
+        "--grid", "4", "--census-geometries", "2", "--census-poses", "20", "--twin-starts", "0", "--out", str(out), "--no-plots", "--quiet",
         "--methods", "four_angles,three_angles,lengths_only",
     ])  # fmt: skip
     assert rc == 0
@@ -194,3 +194,42 @@ def test_cli_accuracy_missing_geometry_file(tmp_path, capsys) -> None:  # type: 
     rc = main(["accuracy", "--geometry", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "x"), "--quiet"])
     assert rc == 1
     assert "nope.toml" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("method", ["four_angles", "three_angles", "lengths_only"])
+def test_study_batch_path_equals_single_calls(general: Geometry, method: str) -> None:
+    rng = np.random.default_rng(8)
+    pos, quat, _ = accuracy.sample_poses(general, 30, rng)
+    model = StudyConfig().noise(general, 14, {})
+    from hexapose.solvers.ik import inverse_kinematics_batch
+    from hexapose.solvers.noise import apply_noise_batch
+
+    noisy = apply_noise_batch(inverse_kinematics_batch(general, pos, quat), model, rng)
+    gm = accuracy.matched_geometry(general, model)
+    enc = accuracy.method_encoders(general, method)
+    assert enc is not None
+    priors = accuracy.perturb_poses(pos, quat, (1e-4, 1e-3), rng) if method == "lengths_only" else None
+    a = accuracy.solve_many(gm, method, noisy, enc, refine=True, priors=priors, use_batch=True)
+    b = accuracy.solve_many(gm, method, noisy, enc, refine=True, priors=priors, use_batch=False)
+    assert np.array_equal(a.status, b.status)
+    assert np.allclose(a.positions, b.positions, atol=1e-12, equal_nan=True)
+    assert np.allclose(np.abs(np.sum(a.quaternions * b.quaternions, axis=1)), 1.0, atol=1e-12)
+
+
+def test_cli_accuracy_plots_or_says_why_not(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    import importlib.util
+
+    out = tmp_path / "acc"
+    rc = main([
+        "accuracy", "--geometry", "general-6-6", "--samples", "10", "--bits", "14", "--timing-samples", "0", "--grid", "4",
+        "--census-geometries", "0", "--census-poses", "10", "--twin-starts", "0", "--methods", "four_angles", "--out", str(out), "--quiet",
+    ])  # fmt: skip
+    assert rc == 0
+    pngs = sorted(out.glob("*.png"))
+    if importlib.util.find_spec("matplotlib") is None:
+        assert not pngs
+        assert "matplotlib is not installed" in capsys.readouterr().err
+    else:
+        names = {p.name for p in pngs}
+        assert {"fig3_sweep.png", "margin_xy_four_angles.png", "margin_rp_four_angles.png", "error_xy_four_angles_refined.png", "error_vs_bits.png"} <= names
+        assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
