@@ -30,6 +30,8 @@ from .pose import Pose
 from .rotation import Array, matrix_to_quat, quat_to_matrix
 
 UNIQUE, AMBIGUOUS, DEGENERATE, INCONSISTENT, NO_SOLUTION = 0, 1, 2, 3, 4
+CHUNK = 8192
+"""Rows solved per vectorised pass: small enough that the temporaries stay in cache."""
 OK = -1
 
 
@@ -173,95 +175,162 @@ def _measured(lay: _Layout, L: Array, P: Array, t1: Array, t2: Array) -> Array:
     return np.concatenate(cols, axis=1)
 
 
-def _predict(C: K.Consts, G: Geometry, lay: _Layout, p: Array, R: Array, jac: bool) -> tuple[Array, Array | None]:
-    """Predicted readings (M, n) and, if jac, d(pred)/dx (M, n, 6) at poses p (M,3), R (M,3,3)."""
-    q = np.einsum("mij,lj->mli", R, G.B)
-    d = q + p[:, None, :] - G.A
-    rho = np.sqrt(np.einsum("mli,mli->ml", d, d))
-    preds = [rho]
-    rows = []
-    if jac:
-        n = d / rho[..., None]
-        rows.append(np.concatenate((n, np.cross(q, n)), axis=2))
-    if lay.npass:
-        qp = np.einsum("mij,lj->mli", R, G.B_passive[: lay.npass])
-        dp = qp + p[:, None, :] - G.A_passive[: lay.npass]
-        rp = np.sqrt(np.einsum("mli,mli->ml", dp, dp))
-        preds.append(rp)
+def _predict_T(C: K.Consts, lay: _Layout, pT: Array, RT: Array, jac: bool) -> tuple[Array, Array | None]:
+    """Component-major prediction: pT (3, M), RT (3, 3, M) -> pred (n, M) and J (n, 6, M).
+
+    Every operation is on a contiguous (M,) array with Python-float
+    coefficients: much faster than einsum over small trailing axes.
+    """
+    M = pT.shape[1]
+    n = lay.n
+    pred = np.empty((n, M))
+    J = np.empty((n, 6, M)) if jac else None
+    px, py, pz = pT[0], pT[1], pT[2]
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = RT[0, 0], RT[0, 1], RT[0, 2], RT[1, 0], RT[1, 1], RT[1, 2], RT[2, 0], RT[2, 1], RT[2, 2]
+    legs = []
+    pts = [(C.a[i], C.b[i]) for i in range(6)] + [(C.ap[k], C.bp[k]) for k in range(lay.npass)]
+    for row, ((ax, ay, az), (bx, by, bz)) in enumerate(pts):
+        qx = r00 * bx + r01 * by + r02 * bz
+        qy = r10 * bx + r11 * by + r12 * bz
+        qz = r20 * bx + r21 * by + r22 * bz
+        dx = px + qx - ax
+        dy = py + qy - ay
+        dz = pz + qz - az
+        rho = np.sqrt(dx * dx + dy * dy + dz * dz)
+        pred[row] = rho
+        if row < 6:
+            legs.append((dx, dy, dz, qx, qy, qz, rho))
         if jac:
-            n = dp / rp[..., None]
-            rows.append(np.concatenate((n, np.cross(qp, n)), axis=2))
+            inv = 1.0 / rho
+            nx, ny, nz = dx * inv, dy * inv, dz * inv
+            Jr = J[row]  # type: ignore[index]
+            Jr[0], Jr[1], Jr[2] = nx, ny, nz
+            Jr[3] = qy * nz - qz * ny
+            Jr[4] = qz * nx - qx * nz
+            Jr[5] = qx * ny - qy * nx
+    row = 6 + lay.npass
     for i, kind in lay.enc_cols:
-        di = d[:, i]
-        u, v, w = np.array(C.u[i]), np.array(C.v[i]), np.array(C.w[i])
-        X = di @ w
-        Y = -(di @ v)
+        dx, dy, dz, qx, qy, qz, rho = legs[i]
+        u, v, w = C.u[i], C.v[i], C.w[i]
+        X = dx * w[0] + dy * w[1] + dz * w[2]
+        Y = -(dx * v[0] + dy * v[1] + dz * v[2])
         hh = np.maximum(X * X + Y * Y, 1e-300)
         if kind == 1:
-            preds.append(np.arctan2(Y, X)[:, None])
+            pred[row] = np.arctan2(Y, X)
             if jac:
-                gv = -(X[:, None] * v + Y[:, None] * w) / hh[:, None]
+                k = -1.0 / hh
+                gx = k * (X * v[0] + Y * w[0])
+                gy = k * (X * v[1] + Y * w[1])
+                gz = k * (X * v[2] + Y * w[2])
         else:
-            s = di @ u
+            s = dx * u[0] + dy * u[1] + dz * u[2]
             h = np.sqrt(hh)
-            preds.append(np.arctan2(s, h)[:, None])
+            pred[row] = np.arctan2(s, h)
             if jac:
-                r2 = rho[:, i] ** 2
+                r2 = rho * rho
                 k1 = h / r2
                 k2 = s / (h * r2)
-                gv = k1[:, None] * u - k2[:, None] * (di - s[:, None] * u)
+                gx = k1 * u[0] - k2 * (dx - s * u[0])
+                gy = k1 * u[1] - k2 * (dy - s * u[1])
+                gz = k1 * u[2] - k2 * (dz - s * u[2])
         if jac:
-            rows.append(np.concatenate((gv, np.cross(q[:, i], gv)), axis=1)[:, None, :])
-    pred = np.concatenate(preds, axis=1)
-    J = np.concatenate(rows, axis=1) if jac else None
+            Jr = J[row]  # type: ignore[index]
+            Jr[0], Jr[1], Jr[2] = gx, gy, gz
+            Jr[3] = qy * gz - qz * gy
+            Jr[4] = qz * gx - qx * gz
+            Jr[5] = qx * gy - qy * gx
+        row += 1
     return pred, J
 
 
-def _weighted_residuals(lay: _Layout, meas: Array, pred: Array) -> Array:
-    r = meas - pred
+def _predict(C: K.Consts, G: Geometry, lay: _Layout, p: Array, R: Array, jac: bool) -> tuple[Array, Array | None]:
+    """Predicted readings (M, n) and, if jac, d(pred)/dx (M, n, 6) at poses p (M,3), R (M,3,3)."""
+    pred, J = _predict_T(C, lay, np.ascontiguousarray(p.T), np.ascontiguousarray(R.transpose(1, 2, 0)), jac)
+    return pred.T, (J.transpose(2, 0, 1) if J is not None else None)
+
+
+def _weighted_residuals_T(lay: _Layout, measT: Array, predT: Array) -> Array:
+    r = measT - predT
     ne = 6 + lay.npass
     for c, (i, kind) in enumerate(lay.enc_cols):
         if kind == 1:
-            r[:, ne + c] = _wrap(r[:, ne + c])
-    return r * lay.w
+            r[ne + c] = _wrap(r[ne + c])
+    return r * lay.w[:, None]
 
 
-def _chol_solve(N: Array, g: Array) -> tuple[Array, Array, Array]:
-    """Batched 6x6 Cholesky solve mirroring kernel.solve_normal; returns (dx, ok, Lfactor)."""
-    M = N.shape[0]
-    tol = 1e-14 * np.max(np.diagonal(N, axis1=1, axis2=2), axis=1)
-    L = np.zeros((M, 6, 6))
-    ok = np.ones(M, dtype=bool)
+def _weighted_residuals(lay: _Layout, meas: Array, pred: Array) -> Array:
+    return _weighted_residuals_T(lay, meas.T, pred.T).T
+
+
+def _chol_solve_T(N: list[list[Array]], g: list[Array]) -> tuple[Array, Array, list[list[Array]]]:
+    """Component-major 6x6 Cholesky solve mirroring kernel.solve_normal; returns (dx (6, M), ok, L)."""
+    tol = 1e-14 * np.maximum.reduce([N[i][i] for i in range(6)])
+    L: list[list[Array]] = [[None] * 6 for _ in range(6)]  # type: ignore[list-item]
+    inv: list[Array] = [None] * 6  # type: ignore[list-item]
+    ok = np.ones(tol.shape, dtype=bool)
     for j in range(6):
-        s = N[:, j, j] - np.sum(L[:, j, :j] ** 2, axis=1)
+        s = N[j][j].copy()
+        for k in range(j):
+            s -= L[j][k] * L[j][k]
         ok &= s > tol
         d = np.sqrt(np.where(s > 0, s, 1.0))
-        L[:, j, j] = d
+        L[j][j] = d
+        inv[j] = 1.0 / d
         for i in range(j + 1, 6):
-            L[:, i, j] = (N[:, i, j] - np.sum(L[:, i, :j] * L[:, j, :j], axis=1)) / d
-    y = np.zeros((M, 6))
+            t = N[i][j].copy()
+            for k in range(j):
+                t -= L[i][k] * L[j][k]
+            L[i][j] = t * inv[j]
+    y: list[Array] = [None] * 6  # type: ignore[list-item]
     for i in range(6):
-        y[:, i] = (g[:, i] - np.sum(L[:, i, :i] * y[:, :i], axis=1)) / L[:, i, i]
-    x = np.zeros((M, 6))
+        t = g[i].copy()
+        for k in range(i):
+            t -= L[i][k] * y[k]
+        y[i] = t * inv[i]
+    x: list[Array] = [None] * 6  # type: ignore[list-item]
     for i in range(5, -1, -1):
-        x[:, i] = (y[:, i] - np.sum(L[:, i + 1 :, i] * x[:, i + 1 :], axis=1)) / L[:, i, i]
-    return x, ok, L
+        t = y[i].copy()
+        for k in range(i + 1, 6):
+            t -= L[k][i] * x[k]
+        x[i] = t * inv[i]
+    return np.array(x), ok, L
 
 
 class _LinB:
-    """Vectorised :class:`solving._Lin` over M candidate poses."""
+    """Vectorised :class:`solving._Lin` over M candidate poses (component-major inside)."""
 
     def __init__(self, C: K.Consts, G: Geometry, lay: _Layout, meas: Array, p: Array, R: Array):
         self.p, self.R = p, R
-        pred, J = _predict(C, G, lay, p, R, True)
-        self.res = _weighted_residuals(lay, meas, pred)
-        self.J = J * lay.w[None, :, None]  # type: ignore[operator]
-        N = np.einsum("mni,mnj->mij", self.J, self.J)
-        g = np.einsum("mni,mn->mi", self.J, self.res)
-        self.dx, self.ok, self.L = _chol_solve(N, g)
-        self.rr = _dot(self.res, self.res)
-        self.chi2_lin = np.where(self.ok, np.maximum(0.0, self.rr - _dot(g, self.dx)), self.rr)
-        self.step = np.where(self.ok, _step_norm(C.ell, self.dx), np.inf)
+        pT = np.ascontiguousarray(p.T)
+        RT = np.ascontiguousarray(R.transpose(1, 2, 0))
+        predT, JT = _predict_T(C, lay, pT, RT, True)
+        resT = _weighted_residuals_T(lay, meas.T, predT)
+        JT *= lay.w[:, None, None]  # type: ignore[operator]
+        Jc = [JT[:, a, :] for a in range(6)]  # (n, M) each
+        N = [[None] * 6 for _ in range(6)]
+        for a in range(6):
+            for b in range(a + 1):
+                N[a][b] = N[b][a] = np.einsum("nm,nm->m", Jc[a], Jc[b])
+        g = [np.einsum("nm,nm->m", Jc[a], resT) for a in range(6)]
+        dxT, self.ok, self.Lc = _chol_solve_T(N, g)  # type: ignore[arg-type]
+        self.resT, self.JT = resT, JT
+        self.res = resT.T
+        self.J = JT.transpose(2, 0, 1)
+        self.dx = dxT.T
+        self.rr = np.einsum("nm,nm->m", resT, resT)
+        gdx = sum(g[a] * dxT[a] for a in range(6))
+        self.chi2_lin = np.where(self.ok, np.maximum(0.0, self.rr - gdx), self.rr)
+        self.step = np.where(self.ok, np.sqrt(dxT[0] ** 2 + dxT[1] ** 2 + dxT[2] ** 2 + C.ell * C.ell * (dxT[3] ** 2 + dxT[4] ** 2 + dxT[5] ** 2)), np.inf)
+
+    @property
+    def L(self) -> Array:
+        """Cholesky factor (M, 6, 6), lower."""
+        M = self.res.shape[0]
+        out = np.zeros((M, 6, 6))
+        for i in range(6):
+            for j in range(i + 1):
+                out[:, i, j] = self.Lc[i][j]
+        return out
 
 
 def _worst_b(lay: _Layout, res: Array, J: Array, L: Array, ok: Array) -> np.ndarray:
@@ -581,7 +650,10 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
     ambiguous = np.zeros(M, dtype=bool)
     radius = np.full(M, S.MAX_MOVE)
     bp, bR = p0.copy(), R0.copy()
-    b_res, b_J, b_dx, b_ok, b_L = lin0.res.copy(), lin0.J.copy(), lin0.dx.copy(), lin0.ok.copy(), lin0.L.copy()
+    b_res, b_dx, b_ok = lin0.res.copy(), lin0.dx.copy(), lin0.ok.copy()
+    keep_J = not refine  # J and the factor are needed afterwards only to name the worst sensor without refinement
+    b_J = lin0.J.copy() if keep_J else None
+    b_L = lin0.L if keep_J else None
     b_chi2, b_lin = lin0.chi2_lin.copy(), np.ones(M, dtype=bool)
     alt_p = np.full((M, 3), np.nan)
     alt_R = np.full((M, 3, 3), np.nan)
@@ -605,6 +677,8 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
         rb = _weighted_residuals(lay, meas_t, _predict(C, G, lay, pb, Rb, False)[0])
         ga = np.any(np.abs(ra) > lim, axis=1)
         gb = np.any(np.abs(rb) > lim, axis=1)
+        unused = ~cf.used[rows[t]]
+        ra, rb = ra * unused, rb * unused  # a gated candidate is scored on the measurements the closed form did not use
         rra, rrb = _dot(ra, ra), _dot(rb, rb)
         both = ga & gb
         ga = np.where(both, ~(rra <= rrb), ga)  # the best raw one (first on ties) is linearised
@@ -623,11 +697,18 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
         # best candidate's data
         tb = t[pick_b]
         bp[tb], bR[tb] = pb[pick_b], Rb[pick_b]
-        b_res[tb], b_J[tb], b_dx[tb], b_ok[tb], b_L[tb] = lb.res[pick_b], lb.J[pick_b], lb.dx[pick_b], lb.ok[pick_b], lb.L[pick_b]
+        b_res[tb], b_dx[tb], b_ok[tb] = lb.res[pick_b], lb.dx[pick_b], lb.ok[pick_b]
+        if keep_J:
+            b_J[tb], b_L[tb] = lb.J[pick_b], lb.L[pick_b]  # type: ignore[index]
         b_chi2[tb] = lb.chi2_lin[pick_b]
         # a gated best (not linearised) cannot be refined
         b_lin[t] = np.where(pick_b, ~gb, ~ga)
         b_chi2[t] = np.where(b_lin[t], b_chi2[t], np.where(pick_b, rrb, rra))
+        gt = t[~b_lin[t]]
+        if gt.size:
+            gsel = ~b_lin[t]
+            b_res[gt] = np.where(pick_b[gsel, None], rb[gsel], ra[gsel])
+            b_ok[gt] = False
         alt_p[t] = np.where(pick_b[:, None], pa, pb)
         alt_R[t] = np.where(pick_b[:, None, None], Ra, Rb)
     has_dx = b_ok & b_lin
@@ -812,8 +893,11 @@ def solve_batch(
     keys, inverse = np.unique(pattern, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
     res_arr = None
+    chunks = []
     for gk in range(keys.shape[0]):
-        idx = np.nonzero(inverse == gk)[0]
+        members = np.nonzero(inverse == gk)[0]
+        chunks.extend(members[c : c + CHUNK] for c in range(0, members.size, CHUNK))
+    for idx in chunks:
         has_t1 = h1[idx[0]].tolist()
         has_t2 = h2[idx[0]].tolist()
         lay = _Layout(C, has_t1, has_t2, P.shape[1])

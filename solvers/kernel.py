@@ -20,6 +20,7 @@ L7..L9 (passive), then per leg with encoders t1_i, t2_i.  Residuals are
 
 from __future__ import annotations
 
+import functools
 import math
 import weakref
 from typing import Any, Sequence
@@ -101,11 +102,11 @@ def rotate_left(d0: float, d1: float, d2: float, R: Mat) -> Mat:
 
 def rotation_angle(R1: Mat, R2: Mat) -> float:
     """Angle (rad) of R1^T R2."""
-    # trace(R1^T R2) = sum of elementwise products
-    tr = sum(a * b for a, b in zip(R1, R2))
-    # skew part of R1^T R2
     a00, a01, a02, a10, a11, a12, a20, a21, a22 = R1
     b00, b01, b02, b10, b11, b12, b20, b21, b22 = R2
+    # trace(R1^T R2) = sum of elementwise products
+    tr = a00 * b00 + a01 * b01 + a02 * b02 + a10 * b10 + a11 * b11 + a12 * b12 + a20 * b20 + a21 * b21 + a22 * b22
+    # skew part of R1^T R2
     m01 = a00 * b01 + a10 * b11 + a20 * b21
     m10 = a01 * b00 + a11 * b10 + a21 * b20
     m02 = a00 * b02 + a10 * b12 + a20 * b22
@@ -123,6 +124,7 @@ def wrap(a: float) -> float:
     return a - TWO_PI * math.floor((a + math.pi) / TWO_PI)
 
 
+@functools.lru_cache(maxsize=64)
 def chi2_threshold(dof: int, z: float = 4.753424) -> float:
     """Upper chi-square quantile for `dof` degrees of freedom (Wilson-Hilferty).
 
@@ -487,3 +489,44 @@ def solve_normal(N: list[list[float]], g: Sequence[float]) -> tuple[list[float] 
     """
     tol = 1e-14 * max(N[0][0], N[1][1], N[2][2], N[3][3], N[4][4], N[5][5])
     return _chol_solve6(N, g, tol)  # type: ignore[no-any-return]
+
+
+def residuals_of(C: Consts, o: Obs, p: Vec, R: Mat, items: Sequence[tuple[int, int, int]]) -> list[tuple[int, float, float, float]]:
+    """Residuals of selected measurements only.
+
+    items: (column, kind, index) with kind 0 = actuated length of leg index,
+    1 = passive length, 2 = t1 of leg index, 3 = t2 of leg index.  Returns
+    (column, residual in SI units, weighted residual, weight) per item.
+    """
+    px, py, pz = p
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+    out = []
+    for col, kind, i in items:
+        if kind == 1:
+            bx, by, bz = C.bp[i]
+            ax, ay, az = C.ap[i]
+        else:
+            bx, by, bz = C.b[i]
+            ax, ay, az = C.a[i]
+        dx = px + r00 * bx + r01 * by + r02 * bz - ax
+        dy = py + r10 * bx + r11 * by + r12 * bz - ay
+        dz = pz + r20 * bx + r21 * by + r22 * bz - az
+        if kind == 0:
+            r = o.L[i] - math.sqrt(dx * dx + dy * dy + dz * dz)
+            w = C.wL
+        elif kind == 1:
+            r = o.P[i] - math.sqrt(dx * dx + dy * dy + dz * dz)
+            w = C.wP
+        else:
+            u, v, ww = C.u[i], C.v[i], C.w[i]
+            X = dx * ww[0] + dy * ww[1] + dz * ww[2]
+            Y = -(dx * v[0] + dy * v[1] + dz * v[2])
+            e = o.enc[i]
+            if kind == 2:
+                r = wrap(e[0] - math.atan2(Y, X))  # type: ignore[index]
+            else:
+                s = dx * u[0] + dy * u[1] + dz * u[2]
+                r = e[1] - math.atan2(s, math.sqrt(X * X + Y * Y))  # type: ignore[index,operator]
+            w = C.wE
+        out.append((col, r, r * w, w))
+    return out

@@ -68,8 +68,8 @@ MAX_MOVE = 0.02
 """Largest move (m, position plus ell x rotation) refinement may make from its closed-form candidate."""
 
 DEFAULT_MAX_ITERATIONS = 5
-DEFAULT_TOL = 1e-10
-"""Refinement stop (m): step, or its second-order remainder, below this."""
+DEFAULT_TOL = 1e-9
+"""Refinement stop (m): step, or its second-order remainder, below this (1/1000 of a 1 um length sigma)."""
 
 NEWTON_TOL = 1e-12
 NEWTON_MAX_ITERATIONS = 50
@@ -87,7 +87,9 @@ def make_pose(p: Sequence[float], R: Sequence[float]) -> Pose:
     pose = object.__new__(Pose)
     object.__setattr__(pose, "position", np.array(p, dtype=float))
     object.__setattr__(pose, "quaternion", np.array(q))
-    object.__setattr__(pose, "_R", np.array(K.quat_to_mat(q)).reshape(3, 3))
+    # R is orthonormal to round-off (closed forms and Rodrigues updates), so it
+    # is stored as is rather than rebuilt from q (same matrix to ~1e-16).
+    object.__setattr__(pose, "_R", np.array(R, dtype=float).reshape(3, 3))
     return pose
 
 
@@ -164,11 +166,13 @@ def _refine(C: K.Consts, o: K.Obs, lin: _Lin, radius: float, max_iter: int, tol:
     dx = lin.dx
     rho_min = max(1e-3, min(o.L))
     it = 0
+    acc = 0.0  # sum of step norms: an upper bound of the distance moved (triangle inequality)
     while dx is not None and it < max_iter:
         p, R = _apply(p, R, dx)
         it += 1
         s = _step_norm(C, dx)
-        if not math.isfinite(s) or distance(C, start, (p, R)) > radius:
+        acc += s
+        if not math.isfinite(s) or (acc > radius and distance(C, start, (p, R)) > radius):
             return start[0], start[1], it, False, f"refinement left the candidate's branch (moved more than {radius:.3g} m); closed-form pose kept"
         if s < tol or s * s / rho_min < tol:
             break
@@ -207,23 +211,39 @@ def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm) -> list:
     measurement cannot become a fit within the noise by refinement and is
     scored by its raw cost; at least the best raw candidate is always linearised.
     """
-    kappa = 5.0 * max(1.0, cf.condition if math.isfinite(cf.condition) else 1.0)
-    sig_e = kappa / C.wE
+    key = (cf.used, tuple(o.names), cf.condition)
+    plan = C.extra.get(key)
+    if plan is None:
+        kappa = 5.0 * max(1.0, cf.condition if math.isfinite(cf.condition) else 1.0)
+        sig_e = kappa / C.wE
+        items = []
+        for k, nm in enumerate(o.names):
+            if nm in cf.used:
+                continue
+            if nm[0] == "L":
+                leg = int(nm[1:]) - 1
+                items.append((k, 0 if leg < 6 else 1, leg if leg < 6 else leg - 6))
+            else:
+                items.append((k, 2 if nm[1] == "1" else 3, int(nm[3:]) - 1))
+        plan = (items, sig_e, kappa)
+        if len(C.extra) > 256:
+            C.extra.clear()
+        C.extra[key] = plan
+    items, sig_e, kappa = plan
+    # sig_l depends on the measured lengths: compare in units of one sigma_pred
     sig_l = 3.0 / C.wL + max(o.L) * sig_e
-    used = cf.used
-    names = o.names
-    lim = []
-    for k, nm in enumerate(names):
-        if nm in used:
-            lim.append(math.inf)
-        elif nm[0] == "L":
-            lim.append(GATE * sig_l * (C.wL if k < 6 else C.wP))
-        else:
-            lim.append(GATE * sig_e * C.wE)
+    lim_l = GATE * sig_l
+    lim_e = GATE * sig_e
+    n = o.n
     raws = []
     for p, R in cf.candidates:
-        res = K.residuals(C, o, p, R)
-        raws.append(_Raw(p, R, res) if any(abs(r) > l for r, l in zip(res, lim)) else None)
+        res = [0.0] * n
+        gated = False
+        for k, val, resid_w, w in K.residuals_of(C, o, p, R, items):
+            res[k] = resid_w
+            if abs(val) > (lim_l if k < 6 + len(o.P) else lim_e):
+                gated = True
+        raws.append(_Raw(p, R, res) if gated else None)
     if all(r is not None for r in raws):
         b = min(range(len(raws)), key=lambda k: raws[k].rr)  # type: ignore[union-attr]
         raws[b] = None
@@ -389,9 +409,13 @@ def select(C: K.Consts, o: K.Obs, method: str, cf: Mth.ClosedForm, refine: bool,
         lins = _gated(C, o, cf)
     radii = [MAX_MOVE] * n
     if n > 1:
-        for a in range(n):
-            sep = min(distance(C, (lins[a].p, lins[a].R), (lins[b].p, lins[b].R)) for b in range(n) if b != a)
-            radii[a] = min(MAX_MOVE, 0.5 * sep)
+        if n == 2:
+            sep = distance(C, (lins[0].p, lins[0].R), (lins[1].p, lins[1].R))
+            radii = [min(MAX_MOVE, 0.5 * sep)] * 2
+        else:
+            for a in range(n):
+                sep = min(distance(C, (lins[a].p, lins[a].R), (lins[b].p, lins[b].R)) for b in range(n) if b != a)
+                radii[a] = min(MAX_MOVE, 0.5 * sep)
         for a in range(n):
             if lins[a].step > radii[a]:
                 lins[a].score = lins[a].rr
