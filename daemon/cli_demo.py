@@ -13,6 +13,7 @@ latency p50/p99, pose error (p50/p99/max, um and urad), the log file.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -129,6 +130,8 @@ def shutdown_bus(bus: can.BusABC) -> None:
 
     if isinstance(bus, virtual.VirtualBus) and getattr(bus, "channel_id_detached", False):
         with virtual.channels_lock:
+            if virtual.channels.get(bus.channel_id) is not bus.channel:
+                virtual.channels[bus.channel_id] = bus.channel  # the others left: python-can dropped the channel
             if bus.queue not in bus.channel:
                 bus.channel.append(bus.queue)
     bus.shutdown()
@@ -158,10 +161,13 @@ def run_demo(
     logs: Path | None = None,
     live: Any = None,
     config_overrides: dict[str, dict[str, Any]] | None = None,
+    consumer: bool = True,
 ) -> dict[str, Any]:
     """Run simulator + daemon for `duration` s; return the summary dict (see :func:`format_summary`).
 
     live: optional callable(str) given the status line about twice a second.
+    consumer: decode the published frames and compare with the truth (off for benchmarks:
+        the consumer is not part of the daemon's load).
     """
     from .codec import Codec
     from .config import config_from_dict
@@ -199,7 +205,7 @@ def run_demo(
 
     sim_bus = open_bus(interface=interface, channel=channel, fd=fd)
     send_only(sim_bus)
-    consumer_bus = open_bus(interface=interface, channel=channel, fd=fd, can_filters=None)
+    consumer_bus = open_bus(interface=interface, channel=channel, fd=fd, can_filters=None) if consumer else None
     truth: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     sim = Simulator(
         g,
@@ -217,7 +223,7 @@ def run_demo(
         return s
 
     sim.generate_sample = generate_and_remember  # type: ignore[method-assign]
-    checker = PoseChecker(consumer_bus, Codec.from_dbc(config.bus.dbc, fd=fd), truth)
+    checker = PoseChecker(consumer_bus, Codec.from_dbc(config.bus.dbc, fd=fd), truth)  # type: ignore[arg-type]
     daemon = Daemon(config)
     stop_live = threading.Event()
 
@@ -240,7 +246,8 @@ def run_demo(
 
     sim.run = sim_run  # type: ignore[method-assign]
     try:
-        checker.start()
+        if consumer:
+            checker.start()
         printer.start()
         def drive() -> None:
             # the simulator starts once the daemon is ready; the daemon stops right after the
@@ -263,12 +270,16 @@ def run_demo(
     finally:
         stop_live.set()
         checker.halt.set()
-        checker.join(2)
+        if consumer:
+            checker.join(2)
         if sim.running:
             sim.stop()
         shutdown_bus(sim_bus)
-        consumer_bus.shutdown()
+        if consumer_bus is not None:
+            consumer_bus.shutdown()
     d = daemon.diagnostics()
+    if os.environ.get("HEXAPOSE_DEMO_DEBUG"):
+        print(json.dumps(d["recent_misses"], indent=0))
     rec = daemon.recorder.state() if daemon.recorder is not None else {"state": "off"}
     files = daemon.recorder.files if daemon.recorder is not None else []
     return {
@@ -285,6 +296,8 @@ def run_demo(
         "tick_cpu_ms": d["tick_cpu_ms"],
         "loop_cpu_percent": 100.0 * daemon.loop_cpu / daemon.loop_wall if daemon.loop_wall else 0.0,
         "process_cpu_percent": 100.0 * cpu / wall if wall else 0.0,
+        "daemon_cpu_percent": 100.0 * (cpu - sim_cpu.get("s", 0.0)) / wall if wall else 0.0,
+        "process_cpu_s": cpu,
         "sim_cpu_s": sim_cpu.get("s", math.nan),
         "sim": stats.to_dict(),
         "frames": d["frames"],

@@ -120,6 +120,7 @@ class Daemon:
         self.bus_state = "closed"
         self.last_bus_error: str | None = None
         self.bus_error_log: deque[tuple[float, str]] = deque(maxlen=8)
+        self.recent_misses: deque[dict[str, float]] = deque(maxlen=16)
         self._backoff = config.bus.reopen_min_s
         self._next_open = 0.0
         self._ifindex: int | None = None
@@ -528,6 +529,15 @@ class Daemon:
             d.tick_cpu.push(time.thread_time() - c0)
             if end > slot_end:
                 d.deadline_misses += 1
+                self.recent_misses.append(
+                    {
+                        "time": time.time(),
+                        "late_ms": (end - slot_end) * 1e3,
+                        "tick_start_phase": (now - slot_start) / T,
+                        "tick_wall_ms": (end - now) * 1e3,
+                        "tick_cpu_ms": (time.thread_time() - c0) * 1e3,
+                    }
+                )
                 k_next = int((end - t0) // T)
                 d.skipped_slots += max(0, k_next - k - 1)
                 k = max(k + 1, k_next)
@@ -634,6 +644,7 @@ class Daemon:
             "no_data_ticks": d.no_data_ticks,
             "deadline_misses": d.deadline_misses,
             "skipped_slots": d.skipped_slots,
+            "recent_misses": list(self.recent_misses),
             "status_counts": dict(d.status_counts),
             "measurement_errors": d.measurement_errors,
             "solver_errors": d.solver_errors,
