@@ -23,9 +23,12 @@ percentage of the bus time.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import TYPE_CHECKING, Iterable, Sequence
 
 from .codec import Codec, FrameLayout
+
+if TYPE_CHECKING:
+    from hexapose.solvers import Geometry
 
 
 def classic_frame_bits(data_bytes: int, extended: bool = False) -> int:
@@ -70,16 +73,16 @@ class LoadLine:
     load_percent: float
 
 
-def default_sensors(geometry: object | None = None) -> list[str]:
+def default_sensors(geometry: "Geometry | None" = None) -> list[str]:
     """Measurement names of a machine: L1..L6, its encoders, its passive legs (default: the shipped general-6-6)."""
     if geometry is None:
         from hexapose.solvers import Geometry
 
         geometry = Geometry.example("general-6-6")
     names = [f"L{k}" for k in range(1, 7)]
-    for leg, encs in geometry.encoders.items():  # type: ignore[attr-defined]
+    for leg, encs in geometry.encoders.items():
         names += [f"{e}_{leg}" for e in encs]
-    names += [f"L{p.number}" for p in geometry.passive_legs]  # type: ignore[attr-defined]
+    names += [f"L{p.number}" for p in geometry.passive_legs]
     return names
 
 

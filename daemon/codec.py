@@ -303,6 +303,8 @@ class Codec:
             db = cantools.database.load_string(text, database_format="dbc", strict=True)
         except Exception as exc:  # cantools raises ParseError / various on bad files
             raise ConfigError(f"not a valid DBC: {exc}", file=path) from exc
+        if not isinstance(db, cantools.database.can.Database):
+            raise ConfigError("not a CAN database", file=path)
         layouts = [_compile(m, fd=fd, source=str(path)) for m in db.messages]
         return cls(layouts, fd=fd, source=str(path))
 

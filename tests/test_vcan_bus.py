@@ -1,8 +1,8 @@
 """The bus side on the real kernel path (SocketCAN vcan0): outside tools read and write our frames.
 
 Run through tests/harness/run_vcan.py (host vcan0, else inside User-Mode Linux).
-In UML every syscall is slow (~0.3 ms per frame round trip): rates here are low
-on purpose and nothing is timed.
+In UML every syscall is slow (~0.3 ms per frame round trip): rates here are low on
+purpose, the simulator never skips a late sample (max_lag), and nothing is timed.
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ def test_simulator_frames_read_by_candump_and_cantools(vcan_channel: str, genera
     dump = Candump(vcan_channel, tmp_path / "candump.log")
     with open_bus("socketcan", vcan_channel) as bus:
         sim = Simulator(general, Codec.from_dbc(), bus, Sinusoid.default(general), NoiseModel.from_geometry(general),
-                        rate_hz=100, keep=True, seed=5)
+                        rate_hz=100, keep=True, seed=5, max_lag=10**9)
         stats = sim.run(samples=60)
     lines = dump.stop()
     assert stats.send_errors == 0
@@ -93,17 +93,44 @@ def test_simulator_frames_read_by_candump_and_cantools(vcan_channel: str, genera
         name = sim.codec.by_id[m.arbitration_id].name
         assert body.startswith(name + "(")
         vals = {k: float(v) for k, v in _SIG.findall(body)}
-        assert vals["Counter"] == s.counter and vals["CRC"] == m.data[0]
-        meas = [k for k in vals if k in s.values]
-        assert meas, body
-        for k in meas:
-            assert vals[k] == pytest.approx(s.values[k], abs=2.5e-7 + 1e-9), (k, body)
-        # and the values are the inverse kinematics of the recorded truth, within the sensor noise
-        ik = inverse_kinematics(general, Pose(s.position, s.quaternion))
-        for k in meas:
-            exact = ik.lengths[int(k[1:]) - 1] if k.startswith("L") else ik.angles[int(k[3:])][0 if k[1] == "1" else 1]
-            tol = 1e-5 if k.startswith("L") else 1e-4
-            assert abs(vals[k] - exact) < tol, k
+        _check_values(general, s, m, vals)
+
+
+def _check_values(general: Geometry, s, m: can.Message, vals: dict[str, float]) -> None:
+    assert vals["Counter"] == s.counter and vals["CRC"] == m.data[0]
+    meas = [k for k in vals if k in s.values]
+    assert meas, vals
+    for k in meas:
+        assert vals[k] == pytest.approx(s.values[k], abs=2.5e-7 + 1e-9), k
+    # and the values are the inverse kinematics of the recorded truth, within the sensor noise
+    ik = inverse_kinematics(general, Pose(s.position, s.quaternion))
+    for k in meas:
+        exact = ik.lengths[int(k[1:]) - 1] if k.startswith("L") else ik.angles[int(k[3:])][0 if k[1] == "1" else 1]
+        tol = 1e-5 if k.startswith("L") else 1e-4
+        assert abs(vals[k] - exact) < tol, k
+
+
+def test_fd_simulator_frames_read_by_candump(vcan_channel: str, general: Geometry, tmp_path: Path) -> None:
+    """CAN FD: `cantools decode` cannot parse candump's FD lines (``id##<flags><data>``), so the
+    capture is read with python-can's candump-log reader and decoded with cantools' library."""
+    import cantools
+
+    dump = Candump(vcan_channel, tmp_path / "candump.log")
+    with open_bus("socketcan", vcan_channel, fd=True) as bus:
+        sim = Simulator(general, Codec.from_dbc(fd=True), bus, Sinusoid.default(general), NoiseModel.from_geometry(general),
+                        rate_hz=100, keep=True, seed=6, max_lag=10**9)
+        sim.run(samples=50)
+    lines = dump.stop()
+    assert all("##" in ln for ln in lines)
+    (tmp_path / "fd.log").write_text("\n".join(lines) + "\n")
+    got = list(can.io.CanutilsLogReader(str(tmp_path / "fd.log")))
+    sent = [(s, m) for s in sim.generated or [] for m in s.frames]
+    assert len(got) == len(sent) == 100
+    db = cantools.database.load_file(dbc_path("hexapose_fd.dbc"))
+    for (s, m), r in zip(sent, got):
+        assert r.is_fd and r.bitrate_switch and r.arbitration_id == m.arbitration_id and bytes(r.data) == bytes(m.data)
+        vals = {k: float(v) for k, v in db.decode_message(r.arbitration_id, bytes(r.data), decode_choices=False).items()}
+        _check_values(general, s, m, vals)
 
 
 @pytest.mark.parametrize("fd", [False, True], ids=["classic", "fd"])
@@ -190,7 +217,7 @@ FAULTS = {
 def test_every_fault_kind_is_seen_and_counted(vcan_channel: str, general: Geometry, kind: str) -> None:
     n = 80
     sim = Simulator(general, Codec.from_dbc(), None, Sinusoid.default(general), NoiseModel(), rate_hz=100,
-                    faults=FAULTS[kind], keep=True, seed=11)
+                    faults=FAULTS[kind], keep=True, seed=11, max_lag=10**9)
     codec = Codec.from_dbc()
     frames = _run_with_receiver(vcan_channel, sim, codec, n)
     inj = sim.stats.injected
