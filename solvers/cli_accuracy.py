@@ -153,6 +153,7 @@ def _do_accuracy(args: argparse.Namespace) -> int:
     sweep = accuracy_maps.fig3_sweep(config)
     say("Prop. 2")
     p2 = prop2.study(geometry, config, n_geometries=args.census_geometries, poses_per_geometry=args.census_poses, twin_starts=max(0, args.twin_starts))
+    result["command"] = _command(args)
     result["machine"] = machine_info()
     result["machine"]["loaded"] = "timings measured while other jobs shared the machine unless re-measured"
     result["maps"] = maps["summary"]
@@ -174,6 +175,24 @@ def _do_accuracy(args: argparse.Namespace) -> int:
         if w is not None:
             print(f"wrote {w}", file=sys.stderr)
     return 0
+
+
+def _command(args: argparse.Namespace) -> str:
+    """The command line that reproduces this run (every study flag spelled out)."""
+    parts = ["hexapose accuracy", f"--geometry {args.geometry}", f"--samples {args.samples}", f"--seed {args.seed}", f"--bits {args.bits}"]
+    for flag, value in (
+        ("--length-sigma", args.length_sigma),
+        ("--length-resolution", args.length_resolution),
+        ("--encoder-bias", args.encoder_bias or None),
+        ("--box", args.box),
+        ("--methods", args.methods),
+    ):
+        if value is not None:
+            parts.append(f"{flag} {value}")
+    parts += [f"--bias {b}" for b in args.bias]
+    parts += [f"--prior-step {args.prior_step}", f"--branch-tol {args.branch_tol}", f"--timing-samples {args.timing_samples}", f"--grid {args.grid}"]
+    parts += [f"--census-geometries {args.census_geometries}", f"--census-poses {args.census_poses}", f"--twin-starts {args.twin_starts}"]
+    return " ".join(parts)
 
 
 def _jsonable(x: Any) -> Any:
@@ -218,6 +237,13 @@ def markdown(result: dict[str, Any]) -> str:
     lines = [
         f"### {result['geometry']}: {c['samples']} poses, seed {c['seed']}",
         "",
+    ]
+    if result.get("command"):
+        lines += [f"`{result['command']}`", ""]
+    m = result.get("machine")
+    if m:
+        lines += [f"Machine: {m.get('cpu')}, {m.get('cores')} cores; Python {m.get('python')}, numpy {m.get('numpy')}; hexapose {m.get('hexapose')}; {m.get('time')}.", ""]
+    lines += [
         f"Box around home: position +-{c['box']['position_m']} m, roll/pitch/yaw +-{[round(x, 4) for x in c['box']['orientation_rad']]} rad; "
         f"length sigma {c['length_sigma_m']:.3g} m; encoder bias {c['encoder_bias_rad']:.3g} rad; "
         f"lengths_only warm start {c['prior_step']['m']:.3g} m / {c['prior_step']['rad']:.3g} rad off the truth.",
