@@ -75,6 +75,8 @@ class BatchSolution:
 
 
 def _dot(a: Array, b: Array) -> Array:
+    if a.shape[-1] == 3:
+        return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
     return np.einsum("...i,...i->...", a, b)
 
 
@@ -643,22 +645,31 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
     dof = lay.n - 6
     T = K.chi2_threshold(dof)
     meas_r = meas[rows]
-    p0, R0 = cf.p[rows, 0], cf.R[rows, 0]
-    lin0 = _LinB(C, G, lay, meas_r, p0, R0)
     two = nvalid >= 2
-    best_is1 = np.zeros(M, dtype=bool)
-    ambiguous = np.zeros(M, dtype=bool)
-    radius = np.full(M, S.MAX_MOVE)
-    bp, bR = p0.copy(), R0.copy()
-    b_res, b_dx, b_ok = lin0.res.copy(), lin0.dx.copy(), lin0.ok.copy()
-    keep_J = not refine  # J and the factor are needed afterwards only to name the worst sensor without refinement
-    b_J = lin0.J.copy() if keep_J else None
-    b_L = lin0.L if keep_J else None
-    b_chi2, b_lin = lin0.chi2_lin.copy(), np.ones(M, dtype=bool)
-    alt_p = np.full((M, 3), np.nan)
-    alt_R = np.full((M, 3, 3), np.nan)
-    if np.any(two):
-        t = np.nonzero(two)[0]
+    keep_J = False  # J and the factor are recomputed for the (rare) inconsistent rows instead of kept for all
+    n = lay.n
+    # per-candidate linearisation results, filled only where a candidate is linearised
+    st = [
+        {"res": np.zeros((M, n)), "dx": np.zeros((M, 6)), "ok": np.zeros(M, dtype=bool), "rr": np.full(M, np.inf),
+         "chi2": np.full(M, np.inf), "step": np.full(M, np.inf), "J": np.zeros((M, n, 6)) if keep_J else None,
+         "L": np.zeros((M, 6, 6)) if keep_J else None}
+        for _ in range(2)
+    ]  # fmt: skip
+
+    def linearise(slot: int, sel: np.ndarray) -> None:
+        if sel.size == 0:
+            return
+        lb = _LinB(C, G, lay, meas_r[sel], cf.p[rows[sel], slot], cf.R[rows[sel], slot])
+        d = st[slot]
+        d["res"][sel], d["dx"][sel], d["ok"][sel] = lb.res, lb.dx, lb.ok
+        d["rr"][sel], d["chi2"][sel], d["step"][sel] = lb.rr, lb.chi2_lin, lb.step
+        if keep_J:
+            d["J"][sel], d["L"][sel] = lb.J, lb.L
+
+    t = np.nonzero(two)[0]
+    ga = np.zeros(t.size, dtype=bool)
+    gb = np.zeros(t.size, dtype=bool)
+    if t.size:
         meas_t = meas_r[t]
         pa, Ra = cf.p[rows[t], 0], cf.R[rows[t], 0]
         pb, Rb = cf.p[rows[t], 1], cf.R[rows[t], 1]
@@ -666,7 +677,7 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
         kappa = 5.0 * np.maximum(1.0, np.where(np.isfinite(cf.condition[rows[t]]), cf.condition[rows[t]], 1.0))
         sig_e = kappa / C.wE
         sig_l = 3.0 / C.wL + meas_t[:, :6].max(axis=1) * sig_e
-        lim = np.empty((t.size, lay.n))
+        lim = np.empty((t.size, n))
         for k, nm in enumerate(lay.names):
             if nm[0] == "L":
                 lim[:, k] = S.GATE * sig_l * (C.wL if k < 6 else C.wP)
@@ -683,34 +694,49 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
         both = ga & gb
         ga = np.where(both, ~(rra <= rrb), ga)  # the best raw one (first on ties) is linearised
         gb = np.where(both, rra <= rrb, gb)
-        la = lin0  # candidate 0 of all rows is linearised already (rows t are a subset)
-        lb = _LinB(C, G, lay, meas_t, pb, Rb)
+    lin_a = np.ones(M, dtype=bool)
+    lin_a[t] = ~ga
+    linearise(0, np.nonzero(lin_a)[0])
+    linearise(1, t[~gb])
+    A, B = st
+    ambiguous = np.zeros(M, dtype=bool)
+    radius = np.full(M, S.MAX_MOVE)
+    pick = np.zeros(M, dtype=bool)  # best is candidate 1
+    b_lin = lin_a.copy()
+    alt_p = np.full((M, 3), np.nan)
+    alt_R = np.full((M, 3, 3), np.nan)
+    if t.size:
         sep = _distance(ell, pa, Ra, pb, Rb)
         rad = np.minimum(S.MAX_MOVE, 0.5 * sep)
-        sa = np.where(ga | (la.step[t] > rad), np.where(ga, rra, la.rr[t]), la.chi2_lin[t])
-        sb = np.where(gb | (lb.step > rad), np.where(gb, rrb, lb.rr), lb.chi2_lin)
+        sa = np.where(ga | (A["step"][t] > rad), np.where(ga, rra, A["rr"][t]), A["chi2"][t])
+        sb = np.where(gb | (B["step"][t] > rad), np.where(gb, rrb, B["rr"][t]), B["chi2"][t])
         pick_b = sb < sa
-        best_is1[t] = pick_b
+        pick[t] = pick_b
         radius[t] = rad
         runner = np.where(pick_b, sa, sb)
         ambiguous[t] = (dof > 0) & (runner <= T)
-        # best candidate's data
-        tb = t[pick_b]
-        bp[tb], bR[tb] = pb[pick_b], Rb[pick_b]
-        b_res[tb], b_dx[tb], b_ok[tb] = lb.res[pick_b], lb.dx[pick_b], lb.ok[pick_b]
-        if keep_J:
-            b_J[tb], b_L[tb] = lb.J[pick_b], lb.L[pick_b]  # type: ignore[index]
-        b_chi2[tb] = lb.chi2_lin[pick_b]
-        # a gated best (not linearised) cannot be refined
         b_lin[t] = np.where(pick_b, ~gb, ~ga)
-        b_chi2[t] = np.where(b_lin[t], b_chi2[t], np.where(pick_b, rrb, rra))
-        gt = t[~b_lin[t]]
-        if gt.size:
-            gsel = ~b_lin[t]
-            b_res[gt] = np.where(pick_b[gsel, None], rb[gsel], ra[gsel])
-            b_ok[gt] = False
         alt_p[t] = np.where(pick_b[:, None], pa, pb)
         alt_R[t] = np.where(pick_b[:, None, None], Ra, Rb)
+    # the best candidate's data
+    slot = pick.astype(np.intp)
+    bp = cf.p[rows, slot]
+    bR = cf.R[rows, slot]
+    sel1 = pick[:, None]
+    b_res = np.where(sel1, B["res"], A["res"])
+    b_dx = np.where(sel1, B["dx"], A["dx"])
+    b_ok = np.where(pick, B["ok"], A["ok"])
+    b_chi2 = np.where(pick, B["chi2"], A["chi2"])
+    b_J = np.where(pick[:, None, None], B["J"], A["J"]) if keep_J else None
+    b_L = np.where(pick[:, None, None], B["L"], A["L"]) if keep_J else None
+    if t.size:
+        # a gated best (not linearised) cannot be refined; it is scored by its raw misfit
+        gsel = ~b_lin[t]
+        gt = t[gsel]
+        if gt.size:
+            b_chi2[gt] = np.where(pick_b[gsel], rrb[gsel], rra[gsel])
+            b_res[gt] = np.where(pick_b[gsel, None], rb[gsel], ra[gsel])
+            b_ok[gt] = False
     has_dx = b_ok & b_lin
     res_final = None
     if refine:
@@ -762,8 +788,10 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
         worst = np.full(M, "", dtype=object)
         if np.any(incons):
             ii = np.nonzero(incons)[0]
-            e = b_res[ii] - np.where(b_ok[ii, None], np.einsum("mni,mi->mn", b_J[ii], b_dx[ii]), 0.0)
-            worst[ii] = _worst_b(lay, e, b_J[ii], b_L[ii], b_ok[ii])
+            fin = _LinB(C, G, lay, meas_r[ii], bp[ii], bR[ii])
+            okk = b_ok[ii]
+            e = b_res[ii] - np.where(okk[:, None], np.einsum("mni,mi->mn", fin.J, b_dx[ii]), 0.0)
+            worst[ii] = _worst_b(lay, e, fin.J, fin.L, okk)
         res_final = b_res
     if res_out is not None:
         phys = res_final / lay.w
@@ -889,9 +917,11 @@ def solve_batch(
     )  # fmt: skip
     h1 = np.isfinite(T1)
     h2 = np.isfinite(T2)
-    pattern = np.packbits(np.concatenate([h1, h2], axis=1), axis=1, bitorder="little")
-    keys, inverse = np.unique(pattern, axis=0, return_inverse=True)
-    inverse = inverse.reshape(-1)
+    code = (h1.astype(np.int64) @ (1 << np.arange(6))) + (h2.astype(np.int64) @ (1 << np.arange(6, 12)))
+    if N == 0 or np.all(code == code[0]):
+        keys, inverse = code[:1], np.zeros(N, dtype=np.intp)
+    else:
+        keys, inverse = np.unique(code, return_inverse=True)
     res_arr = None
     chunks = []
     for gk in range(keys.shape[0]):
