@@ -186,27 +186,37 @@ def consts(g: Geometry) -> Consts:
 class Obs:
     """One measurement as flat float lists (see module docstring for the order)."""
 
-    __slots__ = ("L", "P", "enc", "names", "n", "has_t1", "has_t2")
+    __slots__ = ("L", "P", "enc", "names", "n", "has_t1", "has_t2", "key")
 
     def __init__(self, m: Measurement, n_passive: int):
         self.L = m.lengths
         self.P = m.passive[:n_passive] if n_passive else ()
         # enc[i] = (t1, t2 or None) or None, i = 0..5
         enc: list[tuple[float, float | None] | None] = [None] * 6
+        key = len(self.P)
         for leg, pair in m.angles.items():
             enc[leg - 1] = pair
+            key |= (1 << (2 * leg)) | ((pair[1] is not None) << (2 * leg + 1))
         self.enc = enc
-        self.has_t1 = [e is not None for e in enc]
-        self.has_t2 = [e is not None and e[1] is not None for e in enc]
-        names = [f"L{i + 1}" for i in range(6)] + [f"L{7 + k}" for k in range(len(self.P))]
-        for i in range(6):
-            e = enc[i]
-            if e is not None:
-                names.append(f"t1_{i + 1}")
-                if e[1] is not None:
-                    names.append(f"t2_{i + 1}")
-        self.names = names
-        self.n = len(names)
+        self.key = key  # the sensor pattern: which encoders are present, how many passive lengths
+        layout = _LAYOUTS.get(key)
+        if layout is None:
+            has_t1 = [e is not None for e in enc]
+            has_t2 = [e is not None and e[1] is not None for e in enc]
+            names = [f"L{i + 1}" for i in range(6)] + [f"L{7 + k}" for k in range(len(self.P))]
+            for i in range(6):
+                if has_t1[i]:
+                    names.append(f"t1_{i + 1}")
+                    if has_t2[i]:
+                        names.append(f"t2_{i + 1}")
+            layout = (has_t1, has_t2, names)
+            _LAYOUTS[key] = layout
+        self.has_t1, self.has_t2, self.names = layout
+        self.n = len(self.names)
+
+
+_LAYOUTS: dict[int, tuple[list[bool], list[bool], list[str]]] = {}
+"""Names and presence flags per sensor pattern (at most 3 * 4^6 patterns; shared, read-only)."""
 
 
 def leg_point(C: Consts, i: int, rho: float, t1: float, t2: float) -> Vec:

@@ -129,13 +129,17 @@ class _Lin:
         self.res, self.rows = K.linearise(C, o, p, R)
         N, g = K.normal_equations(self.res, self.rows)
         self.dx, self.chol = K.solve_normal(N, g)
-        self.rr = sum(r * r for r in self.res)
-        if self.dx is None:
-            self.chi2_lin = self.rr
+        rr = 0.0
+        for r in self.res:
+            rr += r * r
+        self.rr = rr
+        dx = self.dx
+        if dx is None:
+            self.chi2_lin = rr
             self.step = math.inf
         else:
-            self.chi2_lin = max(0.0, self.rr - sum(a * b for a, b in zip(g, self.dx)))
-            self.step = _step_norm(C, self.dx)
+            self.chi2_lin = max(0.0, rr - (g[0] * dx[0] + g[1] * dx[1] + g[2] * dx[2] + g[3] * dx[3] + g[4] * dx[4] + g[5] * dx[5]))
+            self.step = _step_norm(C, dx)
         self.score = self.chi2_lin
 
 
@@ -374,7 +378,12 @@ def solve(
 
         raise MeasurementError(f"passive: {len(measurement.passive)} passive lengths but the geometry has {npass} passive legs")
     o = K.Obs(measurement, npass)
-    method, legs0, why = _resolve(geometry, C, o, method, legs)
+    rkey = ("resolve", o.key, method, None if legs is None else tuple(legs))
+    cached = C.extra.get(rkey)
+    if cached is None:
+        cached = _resolve(geometry, C, o, method, legs)  # depends on the sensor pattern only
+        C.extra[rkey] = cached
+    method, legs0, why = cached
     if why:
         return Solution(None, Status.NO_SOLUTION, method, message=why)
     # U-joint singularity before ranges: at |t2| ~ 90 deg the reading is not wrong, the joint is singular
@@ -410,7 +419,10 @@ def select(C: K.Consts, o: K.Obs, method: str, cf: Mth.ClosedForm, refine: bool,
     radii = [MAX_MOVE] * n
     if n > 1:
         if n == 2:
-            sep = distance(C, (lins[0].p, lins[0].R), (lins[1].p, lins[1].R))
+            p0, p1 = lins[0].p, lins[1].p
+            dp = math.sqrt((p0[0] - p1[0]) ** 2 + (p0[1] - p1[1]) ** 2 + (p0[2] - p1[2]) ** 2)
+            # |dp| is a lower bound of the distance: skip the rotation angle when it already decides
+            sep = dp if dp >= 2 * MAX_MOVE else distance(C, (lins[0].p, lins[0].R), (lins[1].p, lins[1].R))
             radii = [min(MAX_MOVE, 0.5 * sep)] * 2
         else:
             for a in range(n):
