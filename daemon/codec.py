@@ -269,6 +269,13 @@ class Codec:
         self._out_counter = 0
         self._hb_counter = 0
 
+    @property
+    def input_layouts(self) -> Mapping[int, FrameLayout]:
+        """Identifier -> compiled layout of every input message (read-only view for batch decoders)."""
+        from types import MappingProxyType
+
+        return MappingProxyType(self._inputs)
+
     # ------------------------------------------------------------------ construction
 
     @classmethod

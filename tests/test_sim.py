@@ -202,3 +202,64 @@ def test_sim_command(channel, tmp_path, capsys: pytest.CaptureFixture[str]) -> N
     assert len(truth.read_text().splitlines()) == 20
     assert math.isfinite(stats["elapsed_s"])
     assert len(_drain(rx)) == 100
+
+
+class FakeTime:
+    """A monotonic clock whose sleep always oversleeps by `over` seconds (and once stalls)."""
+
+    def __init__(self, over: float = 3e-4, stall_at: float | None = None, stall: float = 0.0):
+        self.now = 100.0
+        self.over = over
+        self.stall_at = stall_at
+        self.stall = stall
+
+    def clock(self) -> float:
+        return self.now
+
+    def sleep(self, d: float) -> None:
+        self.now += d + self.over
+        if self.stall_at is not None and self.now >= self.stall_at:
+            self.now += self.stall
+            self.stall_at = None
+
+
+class RecordingBus(can.BusABC):
+    def __init__(self, clock):
+        self.clock = clock
+        self.sent: list[tuple[float, can.Message]] = []
+        super().__init__(channel="rec")
+
+    def send(self, msg, timeout=None):
+        self.sent.append((self.clock(), msg))
+
+    def _recv_internal(self, timeout):
+        return None, False
+
+
+def test_pacing_uses_absolute_deadlines_so_oversleep_does_not_accumulate(general: Geometry) -> None:
+    ft = FakeTime(over=3e-4)
+    bus = RecordingBus(ft.clock)
+    sim = Simulator(general, bus=bus, noise=NoiseModel(), rate_hz=500, clock=ft.clock, sleep=ft.sleep)
+    stats = sim.run(samples=2000)
+    assert stats.samples == 2000 and stats.late_skipped == 0
+    t0 = bus.sent[0][0]
+    # sample k is sent within one oversleep after its deadline t0 + k / rate, for every k: no drift
+    late = [t - (t0 + k / 500.0) for k, (t, _) in enumerate(bus.sent[::5])]
+    assert max(late) <= 3e-4 + 1e-9 and min(late) >= -1e-9
+    bus.shutdown()
+
+
+def test_a_stall_skips_late_samples_then_keeps_the_schedule(general: Geometry) -> None:
+    ft = FakeTime(over=1e-9, stall_at=100.5, stall=0.1)  # 50 periods lost at t = 0.5 s
+    bus = RecordingBus(ft.clock)
+    sim = Simulator(general, bus=bus, noise=NoiseModel(), rate_hz=500, clock=ft.clock, sleep=ft.sleep, max_lag=5)
+    stats = sim.run(duration=1.0)
+    assert 40 <= stats.late_skipped <= 50
+    assert stats.samples + stats.late_skipped == 500
+    codec = Codec.from_dbc()
+    counters = [codec.decode_message(m).counter for _, m in bus.sent[::5]]
+    jumps = [(b - a) % 256 for a, b in zip(counters, counters[1:])]
+    assert sorted(set(jumps)) == [1, stats.late_skipped + 1]  # one gap: the lost samples
+    t_last = bus.sent[-1][0]
+    assert t_last - 100.0 == pytest.approx(499 / 500, abs=1e-6)  # back on the original schedule
+    bus.shutdown()
