@@ -124,6 +124,36 @@ def test_verify_vcan_variant_and_other_home(tmp_path: Path) -> None:
     assert sorted(p.name for p in network.iterdir()) == ["80-can0.network", "80-vcan0.netdev", "80-vcan0.network"]
 
 
+def test_verify_with_realtime_dropin(tmp_path: Path) -> None:
+    """The optional real-time drop-in (README) loads cleanly on top of the unit."""
+    root = _scratch_root(tmp_path)
+    dropin = root / UNIT_DIR / "hexapose.service.d/50-realtime.conf"
+    shutil.copy2(REPO / "systemd/hexapose.service.d/50-realtime.conf.example", dropin)
+    proc = _verify(root)
+    assert proc.returncode == 0 and proc.stderr.strip() == "", proc.stderr
+
+
+def test_install_config_gives_a_loadable_config(tmp_path: Path) -> None:
+    """`make install-config CAN_INTERFACE=vcan0`: the daemon's own loader accepts the installed
+    config, which names vcan0 and the geometry.toml installed next to it; a second install keeps edits."""
+    from hexapose.daemon.config import load_config
+
+    root = tmp_path / "root"
+    _make(root, "install-config", CAN_INTERFACE="vcan0")
+    etc = root / "etc/hexapose"
+    assert sorted(p.name for p in etc.iterdir()) == ["geometry.toml", "hexapose.toml"]
+    cfg = load_config(etc / "hexapose.toml")
+    assert cfg.bus.channel == "vcan0" and cfg.bus.interface == "socketcan"
+    assert Path(cfg.geometry.file) == etc / "geometry.toml"
+    assert cfg.geometry.geometry.name == "general-6-6"
+    # Directories come from systemd ($LOGS_DIRECTORY, $RUNTIME_DIRECTORY), not from the file.
+    text = (etc / "hexapose.toml").read_text()
+    assert not [line for line in text.splitlines() if line.startswith(("directory", "socket"))]
+    (etc / "hexapose.toml").write_text(text.replace("rate_hz = 500.0", "rate_hz = 250.0"))
+    _make(root, "install-config", CAN_INTERFACE="vcan0")
+    assert load_config(etc / "hexapose.toml").loop.rate_hz == 250.0
+
+
 def test_exposure_score(tmp_path: Path) -> None:
     """`systemd-analyze security --offline=yes` rates the shipped unit <= 2.0 and the README says so."""
     score, report = _exposure(REPO / "systemd/hexapose.service")

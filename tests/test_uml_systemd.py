@@ -155,5 +155,16 @@ def test_stop_is_clean_and_leaves_a_readable_mcap(boot: dict) -> None:
         assert mcap["replay_info"]["returncode"] == 0, mcap["replay_info"]
 
 
+def test_realtime_dropin(boot: dict) -> None:
+    """With 50-realtime.conf every thread of the daemon runs SCHED_FIFO 50, and it still works
+    under RestrictRealtime=yes (systemd sets the policy before exec)."""
+    rt = boot["realtime"]
+    assert rt["start_returncode"] == 0 and rt["show"]["ActiveState"] == "active", rt
+    assert rt["show"]["RestrictRealtime"] == "yes"
+    assert rt["threads"] and all(v == [os.SCHED_FIFO, 50] for v in rt["threads"].values()), rt["threads"]
+    assert rt["status_returncode"] == 0, rt
+    assert rt["stop"]["returncode"] == 0 and rt["stop"]["show"]["Result"] == "success", rt["stop"]
+
+
 def test_no_failed_units(boot: dict) -> None:
     assert boot["failed_units"] == [], boot["failed_units"]

@@ -93,11 +93,15 @@ def step_interface() -> None:
     R["networkd_journal"] = sh("journalctl", "-b", "-u", "systemd-networkd", "--no-pager", "-o", "cat").stdout.splitlines()[-60:]
 
 
+SIM: subprocess.Popen | None = None
+
+
 def start_sim() -> subprocess.Popen | None:
+    global SIM
     if MODE != "real":
         return None
     log = open(f"{OUT}/sim.log", "w")
-    sim = subprocess.Popen(SIM_CMD, stdout=log, stderr=subprocess.STDOUT)
+    sim = SIM = subprocess.Popen(SIM_CMD, stdout=log, stderr=subprocess.STDOUT)
     time.sleep(1.0)
     R["sim"] = {"cmd": SIM_CMD, "running": sim.poll() is None, "returncode": sim.poll()}
     return sim
@@ -276,6 +280,52 @@ def step_mcap() -> None:
         R["mcap"]["reader"].update(json.loads(rd.stdout))
 
 
+def step_realtime() -> None:
+    """The README's optional real-time drop-in: SCHED_FIFO 50 on every thread, sandbox unchanged."""
+    src = "/usr/src/hexapose/systemd/hexapose.service.d/50-realtime.conf.example"
+    dst = "/etc/systemd/system/hexapose.service.d/50-realtime.conf"
+    os.makedirs(os.path.dirname(dst), exist_ok=True)
+    with open(src) as fi, open(dst, "w") as fo:
+        fo.write(fi.read())
+    sh("systemctl", "daemon-reload")
+    # The guest has one slow CPU on which the 500 Hz loop alone is nearly saturated (it reaches
+    # ~320 Hz).  Saturated and SCHED_FIFO, it would leave the simulator and the status client 5 %
+    # of the CPU (RT throttling): stale data, a status call that times out.  That is what the
+    # drop-in's comment warns about; here the loop runs at 100 Hz for this phase.
+    conf = "/etc/hexapose/hexapose.toml"
+    original = open(conf).read()
+    assert "rate_hz = 500.0" in original, "example config changed: adapt the boot test"
+    with open(conf, "w") as fh:
+        fh.write(original.replace("rate_hz = 500.0", "rate_hz = 100.0", 1))
+    try:
+        r = sh("systemctl", "start", UNIT, timeout=120)
+        pid = main_pid()
+        threads = {}
+        for tid in sorted(os.listdir(f"/proc/{pid}/task")) if pid else []:
+            try:
+                threads[tid] = [os.sched_getscheduler(int(tid)), os.sched_getparam(int(tid)).sched_priority]
+            except OSError as exc:
+                threads[tid] = str(exc)
+        status = None
+        if MODE == "real":  # a valid pose again, now computed by a SCHED_FIFO loop
+            status, _ = wait_for(lambda: (x := sh(f"{VENV}/bin/hexapose", "status", "--json", timeout=20)).returncode == 0 and x, 30, 0.5)
+            status = status or sh(f"{VENV}/bin/hexapose", "status", "--json", timeout=20)
+        R["realtime"] = {
+            "start_returncode": r.returncode,
+            "show": show("ActiveState", "CPUSchedulingPolicy", "CPUSchedulingPriority", "RestrictRealtime", "LimitMEMLOCK"),
+            "threads": threads,
+            "status_returncode": status.returncode if status else None,
+            "status_summary": (json.loads(status.stdout).get("summary") if status and status.stdout.startswith("{") else None),
+        }
+        stop = sh("systemctl", "stop", UNIT, timeout=60)
+        R["realtime"]["stop"] = {"returncode": stop.returncode, "show": show("ActiveState", "Result")}
+    finally:
+        with open(conf, "w") as fh:
+            fh.write(original)
+        os.unlink(dst)
+        sh("systemctl", "daemon-reload")
+
+
 def main() -> None:
     R["uptime_at_driver_s"] = float(open("/proc/uptime").read().split()[0])
     R["systemd_version"] = sh("systemctl", "--version").stdout.splitlines()[0]
@@ -301,6 +351,7 @@ def main() -> None:
             ("reload", step_reload),
             ("stop", step_stop),
             ("mcap", step_mcap),
+            ("realtime", step_realtime),
         ):
             t0 = now()
             if name == "sim":
