@@ -613,7 +613,11 @@ class Codec:
         recording_error: bool = False,
         timestamp: float | None = None,
     ) -> can.Message:
-        """The heartbeat/health frame (own rolling counter).  Counts saturate at 255, uptime at 2^24-1 s."""
+        """The heartbeat/health frame (own rolling counter).
+
+        deadline_misses, rejected_frames: totals since start; sent modulo 256 (rolling counts).
+        uptime_s saturates at 2^24-1 s.
+        """
         hb = self.heartbeat_message
         counter = self._hb_counter
         self._hb_counter = (counter + 1) & 0xFF
@@ -622,8 +626,8 @@ class Codec:
             "RecordingActive": int(bool(recording_active)),
             "RecordingError": int(bool(recording_error)),
             "UptimeS": min(max(int(uptime_s), 0), 2**24 - 1),
-            "DeadlineMisses": min(max(int(deadline_misses), 0), 255),
-            "RejectedFrames": min(max(int(rejected_frames), 0), 255),
+            "DeadlineMisses": max(int(deadline_misses), 0) & 0xFF,
+            "RejectedFrames": max(int(rejected_frames), 0) & 0xFF,
         }
         return self._pack(hb, counter, [(f, raws_by_name.get(f.name, 0)) for f in hb.fields], timestamp)
 

@@ -172,7 +172,7 @@ def test_heartbeat_fields(codec: Codec) -> None:
     d = codec.decode_message(m)
     assert d is not None
     assert d.values["State"] == codec.state_codes["degraded"]
-    assert d.values["UptimeS"] == 2**24 - 1 and d.values["DeadlineMisses"] == 3 and d.values["RejectedFrames"] == 255
+    assert d.values["UptimeS"] == 2**24 - 1 and d.values["DeadlineMisses"] == 3 and d.values["RejectedFrames"] == 1000 % 256
     assert d.values["RecordingActive"] == 1 and d.values["RecordingError"] == 0
     assert codec.decode_message(codec.encode_heartbeat()).counter == 1
 

@@ -177,8 +177,8 @@ def heartbeat_signals() -> list[Sig]:
         Sig("RecordingActive", 20, 1, False, 1, 0, 0, 1, "", "1 = the MCAP recorder is writing.", R, {0: "off", 1: "on"}),
         Sig("RecordingError", 21, 1, False, 1, 0, 0, 1, "", "1 = the recorder has failed (disk full, I/O error); the daemon keeps running.", R, {0: "ok", 1: "error"}),
         Sig("UptimeS", 24, 24, False, 1, 0, 0, 16777215, "s", "Seconds since the daemon started (saturates).", R),
-        Sig("DeadlineMisses", 48, 8, False, 1, 0, 0, 255, "", "Loop deadline misses since the previous heartbeat (saturates at 255).", R),
-        Sig("RejectedFrames", 56, 8, False, 1, 0, 0, 255, "", "Input frames rejected by the codec since the previous heartbeat (saturates at 255).", R),
+        Sig("DeadlineMisses", 48, 8, False, 1, 0, 0, 255, "", "Loop deadline misses since the daemon started, modulo 256 (a rolling count: a consumer takes differences modulo 256, so a lost heartbeat loses nothing).", R),
+        Sig("RejectedFrames", 56, 8, False, 1, 0, 0, 255, "", "Input frames rejected by the codec since the daemon started, modulo 256 (rolling count, like DeadlineMisses).", R),
     ]
 
 
