@@ -602,12 +602,16 @@ def prop2_census(geometries: Sequence[Geometry], poses_per_geometry: int, rng: n
     """How often do both three_angles candidates fit all lengths within the noise?
 
     For every geometry, `poses_per_geometry` reachable poses in the box; the
-    other-branch margin (noise-free) against FIT_SIGMAS sigma_B.  Returns the
-    totals, the closest approach and per-geometry counts.
+    other-branch margin (noise-free) against FIT_SIGMAS sigma_B, and the
+    solver's verdict (three_angles, refined) on one noisy copy of the same
+    readings (length sigma, `bits`-bit encoders).  Returns the totals, the
+    closest approach and per-geometry counts.
     """
     total = 0
     fits = 0
     degenerate = 0
+    solver_amb = 0
+    solver_other = 0
     closest: dict[str, Any] | None = None
     per: list[dict[str, Any]] = []
     for g in geometries:
@@ -625,7 +629,24 @@ def prop2_census(geometries: Sequence[Geometry], poses_per_geometry: int, rng: n
         degenerate += c["degenerate"]
         k, s, other = c["closest"], c["sigma_B"], c["other"]
         rec = {"geometry": g.name, "n": int(pos.shape[0]), "fits": c["both_fit"], "min_margin_sigma": float(other[k] / s), "min_misfit_m": float(other[k])}
+        # The solver's own verdict on noisy readings of the same poses.
+        model = NoiseModel(length_sigma=length_sigma, passive_sigma=length_sigma, encoder_bits=bits)
+        noisy = apply_noise_batch(inverse_kinematics_batch(g, pos, quat), model, rng)
+        res = solve_many(matched_geometry(g, model), "three_angles", noisy, enc, refine=True)
+        rec["solver_ambiguous"] = int(np.sum(res.status == 1))
+        rec["solver_not_unique"] = int(np.sum(res.status != 0))
+        solver_amb += rec["solver_ambiguous"]
+        solver_other += rec["solver_not_unique"] - rec["solver_ambiguous"]
         per.append(rec)
         if closest is None or rec["min_margin_sigma"] < closest["min_margin_sigma"]:
             closest = {**rec, "pose": Pose(pos[k], quat[k]).to_dict(), "legs": list(legs)}
-    return {"poses": total, "both_fit": fits, "degenerate": degenerate, "sigma_multiple": FIT_SIGMAS, "closest": closest, "per_geometry": per}
+    return {
+        "poses": total,
+        "both_fit": fits,
+        "degenerate": degenerate,
+        "sigma_multiple": FIT_SIGMAS,
+        "solver_ambiguous": solver_amb,
+        "solver_other_not_unique": solver_other,
+        "closest": closest,
+        "per_geometry": per,
+    }

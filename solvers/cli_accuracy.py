@@ -320,6 +320,7 @@ def markdown(result: dict[str, Any]) -> str:
             "",
             f"- Census: {cen['poses']} poses over {len(cen['per_geometry'])} geometries (this one, perturbed examples, random 6-6s): "
             f"{cen['both_fit']} with both candidates within {cen['sigma_multiple']:g} sigma_B at {p2['bits']} bits; "
+            f"the solver on noisy readings of the same poses: {cen.get('solver_ambiguous', 'n/a')} ambiguous, {cen.get('solver_other_not_unique', 'n/a')} otherwise not unique; "
             f"closest approach {cen['closest']['min_misfit_m']:.3g} m ({cen['closest']['min_margin_sigma']:.3g} sigma_B) on {cen['closest']['geometry']}." if cen.get("closest") else "- Census: no geometry could run three_angles.",
         ]
         for key, label in (("mirror_twin", "Constructed mirror twin"), ("general_twin", "Exact twin found by search")):
