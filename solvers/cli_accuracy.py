@@ -328,6 +328,9 @@ def markdown(result: dict[str, Any]) -> str:
             if t:
                 lines.append(
                     f"- {label} ({t['geometry']}): misfit of the 9 shared readings {t['misfit']:.2g}; twins {t['distance_m']:.3g} m / {t['distance_rad']:.3g} rad apart; "
-                    f"within leg limits: {t['within_limits']}; solver says: {t.get('solver_status', 'n/a')}."
+                    f"within leg limits: {t['within_limits']}; solver says: {t.get('solver_status', 'n/a')}"
+                    + (f" ({t['solver_note']})" if t.get("solver_note") else "")
+                    + (f"; {t['found']} of {t['searches']} searches converged, this one {t['from_home_m']:.3g} m / {t['from_home_rad']:.3g} rad from home" if "found" in t else "")
+                    + "."
                 )
     return "\n".join(lines) + "\n"

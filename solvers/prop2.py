@@ -56,13 +56,23 @@ def solver_check(geometry: Geometry, pose: Pose, twin: Pose, legs: tuple[int, in
     except ImportError:
         return {"solver_status": "solver not available"}
     full, half = legs
+    note = ""
+    if not (_within_limits(geometry, pose) and _within_limits(geometry, twin)):
+        # The solver rejects readings outside the machine's ranges (no_solution);
+        # to ask it about the geometry alone, widen the limits.
+        d = geometry.to_dict()
+        for leg in d["leg"]:
+            leg["min_length"], leg["max_length"] = 1e-3, 1e3
+            leg["t1_range"], leg["t2_range"] = [-math.pi, math.pi], [-math.pi / 2, math.pi / 2]
+        geometry = Geometry.from_dict(d, source=geometry.source)
+        note = "leg and encoder limits widened for this check"
     m = inverse_kinematics(geometry, pose).with_angles({full: ("t1", "t2"), half: ("t1",)})
     sol = solve(geometry, m, "three_angles")
 
     def among(p: Pose) -> bool:
         return any(max(c.distance(p)) < 1e-6 for c in sol.candidates) or (sol.pose is not None and max(sol.pose.distance(p)) < 1e-6)
 
-    return {"solver_status": str(sol.status.value), "candidates": len(sol.candidates), "pose_found": among(pose), "twin_found": among(twin)}
+    return {"solver_status": str(sol.status.value), "candidates": len(sol.candidates), "pose_found": among(pose), "twin_found": among(twin), "solver_note": note}
 
 
 def _twin_record(geometry: Geometry, pose: Pose, twin: Pose, misfit: float, legs: tuple[int, int]) -> dict[str, Any]:
@@ -107,20 +117,24 @@ def general_twin(geometry: Geometry, rng: np.random.Generator, starts: int = 8, 
     home = Pose(geometry.home_position, geometry.home_quaternion)
     pos, quat, _ = accuracy.sample_poses(geometry, starts, rng)
     best: ambiguity.Twin | None = None
-    best_d = math.inf
+    best_key = (True, math.inf)
+    found = 0
     for i in range(starts):
         tw = ambiguity.find_prop2_twin(geometry, Pose(pos[i], quat[i]), full=legs[0], half=legs[1], anchor=home, slide=slide)
         if tw is None:
             continue
+        found += 1
         dp, da = tw.pose.distance(home)
-        d = dp + 0.3 * da
-        if d < best_d:
-            best, best_d = tw, d
+        # prefer twins the machine can reach (both poses inside its limits), then the one nearest home
+        key = (not (_within_limits(geometry, tw.pose) and _within_limits(geometry, tw.twin)), dp + 0.3 * da)
+        if key < best_key:
+            best, best_key = tw, key
     if best is None:
         return None
     rec = _twin_record(geometry, best.pose, best.twin, best.misfit, legs)  # type: ignore[arg-type]
     dp, da = best.pose.distance(home)
     rec["from_home_m"], rec["from_home_rad"] = dp, da
+    rec["searches"], rec["found"] = starts, found
     return rec
 
 
@@ -140,13 +154,14 @@ def census_geometries(geometry: Geometry, n: int, rng: np.random.Generator) -> l
 def study(geometry: Geometry, config: Any, *, n_geometries: int = 40, poses_per_geometry: int = 500, twin_starts: int = 8) -> dict[str, Any]:
     """The whole Prop. 2 answer: census, constructed twin, exact general twin."""
     rng = np.random.default_rng([config.seed, 2])
+    twin_rng = np.random.default_rng([config.seed, 5])  # its own stream: the census size does not change the twin
     bits = geometry.sensors.encoder_bits
     sigma = geometry.sensors.length_sigma if config.length_sigma is None else config.length_sigma
     geoms = census_geometries(geometry, n_geometries, rng)
     census = accuracy.prop2_census(geoms, poses_per_geometry, rng, sigma, bits, None)
     mirror_g, mirror = mirror_example()
     target = geometry if accuracy.method_encoders(geometry, "three_angles") else Geometry.example("general-6-6")
-    general = general_twin(target, rng, starts=twin_starts) if twin_starts > 0 else None
+    general = general_twin(target, twin_rng, starts=twin_starts) if twin_starts > 0 else None
     summary = {"bits": bits, "census": census, "mirror_twin": mirror, "general_twin": general}
     return {"summary": summary, "mirror_geometry": mirror_g}
 
