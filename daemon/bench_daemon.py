@@ -26,8 +26,9 @@ def _scenario(rate: float, fd: bool, duration: float) -> dict[str, Any]:
     from .cli_demo import run_demo
 
     logs = Path(tempfile.mkdtemp(prefix="hexapose-bench-"))
+    window = int(rate * (duration + 5)) + 16  # the percentiles cover the whole run, not the last 4096 ticks
     try:
-        return run_demo(duration=duration, rate=rate, fd=fd, record=True, logs=logs, consumer=False)
+        return run_demo(duration=duration, rate=rate, fd=fd, record=True, logs=logs, consumer=False, config_overrides={"loop": {"window": window}})
     finally:
         shutil.rmtree(logs, ignore_errors=True)
 
@@ -46,7 +47,8 @@ def run(quick: bool) -> list[dict[str, Any]]:
         )
         lat = s["latency_ms"]
         cpu = s["tick_cpu_ms"]
-        per_tick_us = 1e3 * s["loop_cpu_percent"] / 100.0 / rate * 1e3 / 1e3  # loop CPU per tick, us
+        daemon_cpu_s = s["process_cpu_s"] - (s["sim_cpu_s"] if s["sim_cpu_s"] == s["sim_cpu_s"] else 0.0)
+        per_tick_all_us = 1e6 * daemon_cpu_s / ticks
         out += [
             {"name": f"{tag} deadline misses", "unit": "ticks", "median": s["deadline_misses"], "p99": s["deadline_misses"],
              "n": ticks, "target": miss_target if miss_target == "0" else "< 0.1 % of ticks", "note": note},
@@ -60,8 +62,10 @@ def run(quick: bool) -> list[dict[str, Any]]:
                                     f"mean incl. receiving {1e6 * s['loop_cpu_percent'] / 100.0 / rate:.0f} us"},
             {"name": f"{tag} daemon CPU", "unit": "% of one core", "median": s["daemon_cpu_percent"], "p99": s["daemon_cpu_percent"],
              "target": "<= 50" if rate == 1000 else "", "note": f"process CPU minus the simulator thread's; loop thread alone {s['loop_cpu_percent']:.1f} %"},
+            {"name": f"{tag} daemon CPU per tick", "unit": "us", "median": per_tick_all_us, "p99": per_tick_all_us, "n": ticks,
+             "target": f"<= {0.5e6 / rate:.0f}" if rate == 1000 else "",
+             "note": f"all daemon threads (loop, recorder, status) / ticks; x {rate:g} Hz = {per_tick_all_us * rate / 1e4:.1f} % of one core at the nominal rate"},
             {"name": f"{tag} stale ticks", "unit": "ticks", "median": s["status_counts"].get("stale", 0), "p99": s["status_counts"].get("stale", 0), "n": ticks,
              "note": f"statuses {s['status_counts']}; simulator late_skipped {s['sim']['late_skipped']}, max late {s['sim']['max_late_ms']:.2f} ms"},
         ]
-        del per_tick_us
     return out
