@@ -96,15 +96,14 @@ def _do_solve(args: argparse.Namespace) -> int:
     with _open(args.log) as log:
         if geometry is not None:
             geometry = apply_sigma_overrides(geometry, log.config.get("solver", {}))
-        rep = resolve(log, method=args.method, geometry=geometry, progress=prog)
+        rep = resolve(log, method=args.method, geometry=geometry, progress=prog, batch=not args.single, fast=not args.single, check_inputs=not args.no_input_check)
         prog.done()
         elapsed = time.perf_counter() - t0
         d = rep.differences()
         frames_t = log.scan.times(log.channel_id(fmt.TOPIC_RX)) if log.channel_id(fmt.TOPIC_RX) is not None else []
         span = (int(max(frames_t)) - int(min(frames_t))) / 1e9 if len(frames_t) > 1 else 0.0
         statuses: dict[str, int] = {}
-        for s in rep.solutions:
-            k = s.status.value if s is not None else "bad_measurement"
+        for k in rep.status:
             statuses[k] = statuses.get(k, 0) + 1
         same = (args.method is None or args.method == rep.recorded_method) and args.geometry is None
         result = {
@@ -117,6 +116,8 @@ def _do_solve(args: argparse.Namespace) -> int:
             "recorded_solves_matched": len(rep.matched),
             "recorded_solves_unmatched": rep.unmatched,
             "inputs_identical": rep.inputs_identical,
+            "batch": rep.batch,
+            "assembler": rep.assembler,
             "compared": d["compared"],
             "max_abs_difference": d["per_axis"],
             "max_rotation_difference_rad": d["angle"],
@@ -136,7 +137,8 @@ def _do_solve(args: argparse.Namespace) -> int:
         if rep.rejects:
             print("frames rejected: " + ", ".join(f"{k} {v}" for k, v in result["rejected"].items()))
         if rep.matched or rep.unmatched:
-            print(f"recorded solves matched: {len(rep.matched)} (unmatched {rep.unmatched}); inputs identical to the recorded sets: {'yes' if rep.inputs_identical else 'NO'}")
+            same_in = {True: "yes", False: "NO", None: "not checked"}[rep.inputs_identical]
+            print(f"recorded solves matched: {len(rep.matched)} (unmatched {rep.unmatched}); inputs identical to the recorded sets: {same_in}")
             label = "largest difference to the recorded poses" if same else f"differences {rep.method} - recorded {rep.recorded_method} (largest |.|)"
             print(f"{label} over {d['compared']} poses:")
             print("  " + "  ".join(f"{k} {d['per_axis'][k]:.3g} {'m' if k in AXES[:3] else 'rad'}" for k in AXES))
@@ -155,18 +157,17 @@ def _pose_cols(pose: Any) -> list[Any]:
 
 
 def _write_solve_out(out: Path, log: Any, rep: Any) -> None:
-    matched = {i: rec for i, _ss, rec in rep.matched}
+    from hexapose.solvers import Pose
+
+    matched = {i: rec for i, rec in rep.matched}
     if out.suffix.lower() == ".csv":
         with open(out, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["newest_rx_ns", "sample", "status", "method", "x", "y", "z", "qw", "qx", "qy", "qz", "recorded_status", "rec_x", "rec_y", "rec_z", "rec_qw", "rec_qx", "rec_qy", "rec_qz"])
-            from hexapose.solvers import Pose
-
-            for i, (s, sol) in enumerate(zip(rep.sets, rep.solutions)):
-                rec = matched.get(i)
-                rsol = (rec or {}).get("solution") or {}
+            for i, s in enumerate(rep.sets):
+                rsol = (matched.get(i) or {}).get("solution") or {}
                 rpose = Pose.from_dict(rsol["pose"]) if rsol.get("pose") else None
-                w.writerow([s.newest_ns, s.sample, sol.status.value if sol else "bad_measurement", sol.method if sol else "", *_pose_cols(sol.pose if sol else None), rsol.get("status", ""), *_pose_cols(rpose)])
+                w.writerow([s.newest_ns, s.sample, rep.status[i], rep.methods[i], *_pose_cols(rep.pose(i)), rsol.get("status", ""), *_pose_cols(rpose)])
         return
     if out.suffix.lower() != ".mcap":
         raise HexaposeError(f"--out: give a .csv or .mcap file, not {out.name}")
@@ -182,23 +183,25 @@ def _write_solve_out(out: Path, log: Any, rep: Any) -> None:
         s_tf = w.register_schema(fmt.FRAME_TRANSFORM_SCHEMA["title"], "jsonschema", fmt.schema_bytes(fmt.FRAME_TRANSFORM_SCHEMA))
         c_sol = w.register_channel(fmt.TOPIC_SOLUTION, "json", s_sol)
         c_tf = w.register_channel(fmt.TOPIC_TF, "json", s_tf)
-        for k, (s, sol) in enumerate(zip(rep.sets, rep.solutions)):
+        for k, s in enumerate(rep.sets):
             t = s.newest_ns
-            d = sol.to_dict() if sol is not None else None
+            pose = rep.pose(k)
+            status = rep.status[k]
+            valid = status == "unique" and pose is not None
             rec = {
                 "timestamp": fmt.stamp(t),
                 "tick": k + 1,
                 "sample": s.sample,
-                "status": sol.status.value if sol else "no_solution",
-                "status_code": fmt.STATUS_CODES.get(sol.status.value if sol else "no_solution", 4),
-                "valid": bool(sol and sol.valid),
+                "status": status,
+                "status_code": fmt.STATUS_CODES.get(status, 4),
+                "valid": valid,
                 "fresh": True,
-                "pose": sol.pose.to_dict() if sol is not None and sol.valid else None,
-                "solution": d,
+                "pose": pose.to_dict() if valid else None,
+                "solution": {"status": status, "method": rep.methods[k], "pose": pose.to_dict() if pose is not None else None},
             }
             w.add_message(c_sol, t, fmt.dumps(rec), t)
-            if sol is not None and sol.valid:
-                w.add_message(c_tf, t, fmt.encode_tf(t, sol.pose.position, sol.pose.quaternion), t)
+            if valid:
+                w.add_message(c_tf, t, fmt.encode_tf(t, pose.position, pose.quaternion), t)
         w.finish()
 
 
@@ -438,6 +441,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
     a.add_argument("--geometry", default=None, metavar="G", help="geometry TOML or shipped example name (default: the attached one)")
     a.add_argument("--out", default=None, metavar="OUT.mcap|OUT.csv", help="write the re-solved poses")
     a.add_argument("--json", action="store_true")
+    a.add_argument("--single", action="store_true", help="one solve() per set and the daemon's assembler frame by frame (slow; bit-identical path)")
+    a.add_argument("--no-input-check", action="store_true", help="do not compare the rebuilt sets with the recorded ones (faster)")
     a.set_defaults(func=_do_solve)
 
     a = rs.add_parser("play", help="send the recorded input frames on a bus with their original timing")
