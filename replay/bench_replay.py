@@ -64,7 +64,7 @@ def _recover_speed(n_frames: int) -> dict[str, Any]:
     from .recover import recover
 
     with tempfile.TemporaryDirectory() as d:
-        rec = Recorder(d, queue_size=n_frames + 10, fsync=False, rotate_bytes=None, rotate_seconds=None).start()
+        rec = Recorder(d, queue_size=n_frames + 10, fsync=False, rotate_bytes=None, rotate_seconds=None, chunk_seconds=0.05).start()
         frames = [can.Message(timestamp=1.7e9 + i * 5e-5, arbitration_id=0x100 + i % 5, data=os.urandom(8)) for i in range(1000)]
         for i in range(n_frames):
             m = frames[i % 1000]

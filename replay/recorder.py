@@ -368,7 +368,7 @@ class Recorder:
                     self._open_file()  # retry after an error
                 if stopping and not self._q:
                     break
-                time.sleep(self._poll)
+                time.sleep(self._poll if not self._q else 0)
         except BaseException as exc:  # noqa: BLE001 - the recorder must never take the daemon down
             self._fail(exc)
         finally:
@@ -398,7 +398,9 @@ class Recorder:
                 pass
         del w
 
-    def _drain(self) -> None:
+    def _drain(self, complete: bool = False) -> None:
+        """Write queued records until the queue is empty or the chunk is due
+        (`complete`: until empty, for the end of a file)."""
         q = self._q
         if not q:
             return
@@ -412,7 +414,10 @@ class Recorder:
                     self._dropped[k] += c
             return
         try:
-            self._write_items(q, w)
+            while q:
+                self._write_items(q, w)
+                if not complete:
+                    break
         except Exception as exc:  # noqa: BLE001
             self._fail(exc)
 
@@ -426,6 +431,7 @@ class Recorder:
         by = self._written_by
         n = 0
         sleep = time.sleep
+        monotonic = time.monotonic
         while q:
             item = pop()
             kind = item[0]
@@ -468,6 +474,8 @@ class Recorder:
                 self._file_messages += n
                 n = 0
                 sleep(0)  # let the loop thread have the GIL
+                if monotonic() >= self._next_chunk:
+                    break  # a backlog must not grow the chunk: close it on time (crash safety)
         self._written += n
         self._file_messages += n
 
@@ -585,7 +593,7 @@ class Recorder:
         if w is None or s is None:
             return
         try:
-            self._drain()
+            self._drain(complete=True)
             if self._writer is None:  # the drain failed
                 return
             self._notice_drops()

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (
@@ -26,7 +27,6 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
-    MessageIndex,
     MetadataIndex,
     Statistics,
     SummaryOffset,
@@ -129,7 +129,8 @@ def _write(s: Scan, out, progress: Callable[[int, int], None] | None) -> int:  #
             else:
                 for cid, arr in c.index.items():
                     offsets[cid] = pos
-                    put_record(MessageIndex(channel_id=cid, records=[(int(t), int(o)) for t, o in arr.tolist()]))
+                    body = np.ascontiguousarray(arr, dtype="<u8").tobytes()
+                    put(struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(body), cid, len(body)) + body)
             chunk_indexes.append(
                 ChunkIndex(
                     message_start_time=c.message_start_time,

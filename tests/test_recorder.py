@@ -142,9 +142,9 @@ class _StalledRecorder(Recorder):
 
     gate: threading.Event
 
-    def _drain(self) -> None:
+    def _drain(self, complete: bool = False) -> None:
         if self.gate.is_set():
-            super()._drain()
+            super()._drain(complete)
 
 
 def test_full_queue_drops_counts_and_logs(tmp_path: Path) -> None:

@@ -208,3 +208,107 @@ def test_batch_decode_equals_codec_decode_on_garbage() -> None:
             assert dec.values[name][k] == v  # bit-identical
     assert dec.rejects == dict(ref.rejects)
     assert len(ref.rejects) >= 5
+
+
+def _tables_equal(a, b) -> None:
+    assert np.array_equal(a.sample, b.sample) and np.array_equal(a.newest_ns, b.newest_ns)
+    assert [r.values for r in a] == [r.values for r in b]
+
+
+def test_fast_assembly_equals_daemon_assembler(synthetic) -> None:
+    from hexapose.replay.resolve import rebuild_sets, required_names
+
+    path, _, _ = synthetic
+    with Log(path) as log:
+        codec, g = log.codec(), log.geometry()
+        fast, _, how = rebuild_sets(log, codec, required_names(g, ()), fast=True)
+        slow, _, how_slow = rebuild_sets(log, codec, required_names(g, ()), fast=False)
+    assert (how, how_slow) == ("fast", "daemon")
+    _tables_equal(fast, slow)
+
+
+def test_faulty_log_falls_back_to_the_daemon_assembler(tmp_path: Path, capsys) -> None:
+    """Lost frames and a garbage frame: whole-array assembly does not apply; results still match the daemon."""
+    from hexapose.daemon.codec import Codec
+    from hexapose.replay.recorder import Recorder
+    from hexapose.replay.resolve import rebuild_sets, required_names
+    from hexapose.replay.synth import DaemonLike, samples
+    from hexapose.solvers import Geometry, example_path
+
+    g = Geometry.example("general-6-6")
+    codec = Codec.from_dbc()
+    stand = DaemonLike(g, codec, None)
+    rec = Recorder(tmp_path, geometry=example_path("general-6-6"), config=stand.config(), fsync=False, queue_size=10**6)
+    stand.recorder = rec
+    rec.start()
+    for k, s in enumerate(samples(g, codec, 300, 500.0, seed=9)):
+        if k % 37 == 5:
+            s.frames.pop(2)  # a lost frame: that instant never completes
+        if k % 50 == 7:
+            s.frames.insert(1, can.Message(timestamp=s.t, arbitration_id=0x100, data=bytes(8)))  # bad CRC
+        stand.feed(s)
+    rec.close()
+    with Log(rec.files[0]) as log:
+        sets, dec, how = rebuild_sets(log, codec, required_names(g, ()), fast=True)
+        assert how == "daemon" and sum(dec.rejects.values()) > 0
+    d = _json(capsys, ["replay", "solve", rec.files[0], "--json"])
+    assert d["assembler"] == "daemon" and d["recorded_solves_unmatched"] == 0 and d["inputs_identical"]
+    assert d["sets"] == stand.solved and max(d["max_abs_difference"].values()) <= 1e-12
+
+
+def test_single_path_is_bit_identical(synthetic, capsys) -> None:
+    path, stand, _ = synthetic
+    d = _json(capsys, ["replay", "solve", str(path), "--json", "--single"])
+    assert d["batch"] is False and d["assembler"] == "daemon"
+    assert d["compared"] == stand.solved and max(d["max_abs_difference"].values()) == 0.0
+
+
+def test_solution_records_validate_against_schema(synthetic) -> None:
+    import jsonschema
+
+    path, _, _ = synthetic
+    with Log(path) as log:
+        recs = log.json_messages(fmt.TOPIC_SOLUTION)
+        sets = log.json_messages(fmt.TOPIC_SAMPLE_SET)
+    for _, r in recs[:50]:
+        jsonschema.validate(r, fmt.SOLUTION_SCHEMA)
+    for _, r in sets[:50]:
+        jsonschema.validate(r, fmt.SAMPLE_SET_SCHEMA)
+
+
+def test_play_sends_frames_in_order_with_their_spacing(synthetic) -> None:
+    """play() on a virtual bus: every frame arrives, in order, unchanged; deadlines are absolute."""
+    from hexapose.replay.cli_replay import play
+    from hexapose.replay.logread import Log
+
+    path, _, _ = synthetic
+    with Log(path) as log:
+        frames = log.frames()
+    msgs = list(frames.messages())[:400]
+    times = frames.t_ns[:400].tolist()
+    ch = f"play-{id(msgs)}"
+    tx = can.Bus(interface="virtual", channel=ch)
+    rx = can.Bus(interface="virtual", channel=ch)
+    try:
+        fake_now = [0.0]
+        slept: list[float] = []
+
+        def clock() -> float:
+            return fake_now[0]
+
+        def sleep(dt: float) -> None:  # a virtual clock: deadlines are checked exactly, no real waiting
+            slept.append(dt)
+            fake_now[0] += dt
+
+        res = play(msgs, times, tx, speed=2.0, clock=clock, sleep=sleep)
+        got = []
+        while (m := rx.recv(0.5)) is not None:
+            got.append(m)
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+    assert res["sent"] == len(msgs) and len(got) == len(msgs)
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in msgs]
+    # with a perfect clock the last frame goes out exactly at its recorded offset / speed (no accumulated drift)
+    assert fake_now[0] == pytest.approx(0.01 + (times[-1] - times[0]) / 1e9 / 2.0, abs=1e-9)
+    assert res["late_max_us"] == pytest.approx(0.0, abs=1e-3)

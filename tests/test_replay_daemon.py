@@ -64,3 +64,31 @@ def test_daemon_on_virtual_bus_then_replay_solve(tmp_path: Path) -> None:
 def test_daemon_on_vcan_then_replay_solve(tmp_path: Path, vcan_channel: str) -> None:
     path, sent, _ = _record(tmp_path, "socketcan", vcan_channel, 50.0, 100)
     _check(path, sent)
+
+
+@pytest.mark.vcan
+def test_play_onto_vcan_read_by_candump(tmp_path: Path, vcan_channel: str) -> None:
+    """`hexapose replay play` sends the recorded frames on vcan0; can-utils' candump sees them all, in order."""
+    import subprocess
+    import sys
+
+    from hexapose.replay.candump import parse_lines
+    from hexapose.replay.synth import make_log
+
+    path, _, samples = make_log(tmp_path / "log", seconds=0.2, rate=100)
+    dump = tmp_path / "dump.log"
+    with open(dump, "w") as fh:
+        cd = subprocess.Popen(["candump", "-L", vcan_channel], stdout=fh)
+        time.sleep(1.0)
+        r = subprocess.run([sys.executable, "-m", "hexapose.daemon", "replay", "play", str(path), "-i", "socketcan", "-c", vcan_channel, "--speed", "2"],
+                           capture_output=True, text=True, timeout=120)
+        time.sleep(1.0)
+        cd.terminate()
+        cd.wait(10)
+    assert r.returncode == 0, r.stderr
+    got = list(parse_lines(dump.read_text().splitlines()))
+    sent = [m for s in samples for m in s.frames]
+    assert [(f.arbitration_id, f.data) for f in got] == [(m.arbitration_id, bytes(m.data)) for m in sent]
+    span_sent = sent[-1].timestamp - sent[0].timestamp
+    span_got = (got[-1].t_ns - got[0].t_ns) / 1e9
+    assert span_got == pytest.approx(span_sent / 2, rel=0.5)  # original spacing, at speed 2 (UML: loose)
