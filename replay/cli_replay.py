@@ -96,7 +96,7 @@ def _do_solve(args: argparse.Namespace) -> int:
     with _open(args.log) as log:
         if geometry is not None:
             geometry = apply_sigma_overrides(geometry, log.config.get("solver", {}))
-        rep = resolve(log, method=args.method, geometry=geometry, progress=prog, batch=not args.single, fast=not args.single, check_inputs=not args.no_input_check)
+        rep = resolve(log, method=args.method, geometry=geometry, progress=prog, batch=not args.single, fast=not args.single, check_inputs=args.check_inputs)
         prog.done()
         elapsed = time.perf_counter() - t0
         d = rep.differences()
@@ -442,7 +442,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
     a.add_argument("--out", default=None, metavar="OUT.mcap|OUT.csv", help="write the re-solved poses")
     a.add_argument("--json", action="store_true")
     a.add_argument("--single", action="store_true", help="one solve() per set and the daemon's assembler frame by frame (slow; bit-identical path)")
-    a.add_argument("--no-input-check", action="store_true", help="do not compare the rebuilt sets with the recorded ones (faster)")
+    a.add_argument("--check-inputs", action="store_true", help="also compare every rebuilt set's values with the recorded sample set (slower)")
     a.set_defaults(func=_do_solve)
 
     a = rs.add_parser("play", help="send the recorded input frames on a bus with their original timing")

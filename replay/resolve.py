@@ -371,13 +371,14 @@ def resolve(
     progress: Callable[[int, int], None] | None = None,
     batch: bool = True,
     fast: bool = True,
-    check_inputs: bool = True,
+    check_inputs: bool = False,
 ) -> Replayed:
     """Re-solve a log (see the module docstring).  method/geometry None = as recorded.
 
     batch=False: one ``solve`` per set (bit-identical to the daemon's calls);
     fast=False: always the daemon's Assembler frame by frame; check_inputs:
-    compare each matched set's values with the recorded /hexapose/sample_set.
+    also compare each matched set's values with the recorded
+    /hexapose/sample_set (parses every sample-set record: slower).
     """
     cfg = _config_solver(log)
     recorded_method = cfg.get("method") or log.info.get("method")

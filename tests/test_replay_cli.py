@@ -63,7 +63,7 @@ def test_info_reports_gaps(tmp_path: Path, capsys) -> None:
 
 def test_solve_gives_identical_poses(synthetic, capsys) -> None:
     path, stand, samples = synthetic
-    d = _json(capsys, ["replay", "solve", str(path), "--json"])
+    d = _json(capsys, ["replay", "solve", str(path), "--json", "--check-inputs"])
     assert d["sets"] == stand.solved and d["recorded_solves_matched"] == stand.solved
     assert d["recorded_solves_unmatched"] == 0 and d["inputs_identical"]
     assert d["compared"] == stand.solved
@@ -251,7 +251,7 @@ def test_faulty_log_falls_back_to_the_daemon_assembler(tmp_path: Path, capsys) -
     with Log(rec.files[0]) as log:
         sets, dec, how = rebuild_sets(log, codec, required_names(g, ()), fast=True)
         assert how == "daemon" and sum(dec.rejects.values()) > 0
-    d = _json(capsys, ["replay", "solve", rec.files[0], "--json"])
+    d = _json(capsys, ["replay", "solve", rec.files[0], "--json", "--check-inputs"])
     assert d["assembler"] == "daemon" and d["recorded_solves_unmatched"] == 0 and d["inputs_identical"]
     assert d["sets"] == stand.solved and max(d["max_abs_difference"].values()) <= 1e-12
 

@@ -47,7 +47,7 @@ def _check(path: Path, frames_sent: int) -> None:
         assert info["topics"][fmt.TOPIC_RX]["count"] == frames_sent  # everything sent was recorded
         assert info["topics"][fmt.TOPIC_TX]["count"] > 0
         assert info["topics"][fmt.TOPIC_SOLUTION]["count"] > 0
-        rep = resolve(log)
+        rep = resolve(log, check_inputs=True)
     assert rep.unmatched == 0 and rep.inputs_identical
     assert len(rep.matched) == info["topics"][fmt.TOPIC_SAMPLE_SET]["count"] > 10
     d = rep.differences()
