@@ -409,7 +409,7 @@ def _do_recover(args: argparse.Namespace) -> int:
 
     prog = Progress("recover")
     t0 = time.perf_counter()
-    res = recover(args.broken, args.output, progress=prog)
+    res = recover(args.broken, args.output, progress=prog, verify="all" if args.verify_all else "tail")
     prog.done()
     dt = time.perf_counter() - t0
     state = "was already finished" if res.was_finished else f"was cut off ({res.problem})"
@@ -476,4 +476,5 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
     a = rs.add_parser("recover", help="rewrite a cut-off file into a valid indexed one")
     a.add_argument("broken")
     a.add_argument("-o", "--output", required=True, metavar="FIXED.mcap")
+    a.add_argument("--verify-all", action="store_true", help="check the CRC of every chunk (default: the last ones, where a crash leaves damage)")
     a.set_defaults(func=_do_recover)

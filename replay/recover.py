@@ -52,16 +52,18 @@ class RecoverResult:
     was_finished: bool
 
 
-def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, progress: Callable[[int, int], None] | None = None) -> RecoverResult:
+def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, progress: Callable[[int, int], None] | None = None, verify: bool | str = "tail") -> RecoverResult:
     """Rewrite `src` (finished or truncated) into a valid indexed MCAP file `dst`.
 
     progress(done_bytes, total_bytes) is called now and then.  Raises LogError
     when `src` is not MCAP or `dst` cannot be written; `dst` must differ from `src`.
+    verify: chunks whose CRC is checked (see :func:`~hexapose.replay.scan.scan`):
+    "tail" (default: the last chunks, where a crash leaves damage) or "all".
     """
     src_p, dst_p = Path(src), Path(dst)
     if src_p.resolve() == dst_p.resolve():
         raise LogError("recover: the output must be a different file from the input")
-    with scan(src_p) as s:
+    with scan(src_p, verify=verify) as s:
         try:
             with open(dst_p, "wb") as out:
                 n = _write(s, out, progress)

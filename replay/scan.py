@@ -45,6 +45,10 @@ except ImportError:  # pragma: no cover
     _lz4 = None  # type: ignore[assignment]
 
 
+TAIL_CHECKED = 3
+"""Complete chunks at the end of a file whose CRC scan(verify="tail") checks."""
+
+
 class LogError(HexaposeError):
     """A file is not an MCAP log hexapose can read."""
 
@@ -198,12 +202,21 @@ def _parse_message_index(buf: Any, body: int, length: int) -> tuple[int, np.ndar
     return cid, arr.copy()
 
 
-def scan(path: str | os.PathLike[str], *, verify: bool = True) -> Scan:
+def scan(path: str | os.PathLike[str], *, verify: bool | str = "tail") -> Scan:
     """Scan a (possibly truncated) MCAP file.  Raises LogError when it is not MCAP at all.
 
-    verify: decompress every chunk and compare its CRC (a chunk that fails is
-    dropped and counted in ``bad_chunks``).
+    verify: which chunks are decompressed and their CRC compared (a chunk that
+    fails is dropped and counted in ``bad_chunks``): "tail" (default) the last
+    TAIL_CHECKED complete chunks, where a crash or a torn write can leave
+    damage (the writer fsyncs chunk by chunk, so earlier ones are on disk
+    whole); True / "all" every chunk; False / "none" none.
     """
+    if verify is True:
+        verify = "all"
+    elif verify is False:
+        verify = "none"
+    if verify not in ("all", "tail", "none"):
+        raise ValueError(f"verify must be 'all', 'tail' or 'none', not {verify!r}")
     p = Path(path)
     try:
         f = open(p, "rb")
@@ -281,10 +294,10 @@ def scan(path: str | os.PathLike[str], *, verify: bool = True) -> Scan:
             dstart = body + 40 + clen
             ch = ChunkInfo(pos, end, start_t, end_t, usize, ucrc, compression, dstart, dlen)
             try:
-                data = s.chunk_data(ch) if (verify or not s.channels) else b""
-                if verify and ucrc and zlib.crc32(data) != ucrc:
+                data = s.chunk_data(ch) if (verify == "all" or not s.channels) else b""
+                if verify == "all" and ucrc and zlib.crc32(data) != ucrc:
                     raise LogError("chunk CRC mismatch")
-                _, schemas, channels = parse_chunk_records(data, full=False)
+                _, schemas, channels = parse_chunk_records(data, full=False) if data else ({}, [], [])
                 for sc in schemas:
                     s.schemas[sc.id] = sc
                 for c in channels:
@@ -316,6 +329,16 @@ def scan(path: str | os.PathLike[str], *, verify: bool = True) -> Scan:
         pos = end
         s.end_of_data = pos if not in_summary else s.end_of_data
     settle(False if pos + 9 > size or s.problem else True)
+    if verify == "tail":
+        for c in list(s.chunks[-TAIL_CHECKED:]):
+            try:
+                ok = not c.uncompressed_crc or zlib.crc32(s.chunk_data(c)) == c.uncompressed_crc
+            except Exception:  # noqa: BLE001
+                ok = False
+            if not ok:
+                s.bad_chunks += 1
+                s.chunks.remove(c)
+                s.items = [it for it in s.items if it[1] is not c]
     # channels registered in the middle of a chunk (not hexapose's writer): find them
     missing = {cid for c in s.chunks for cid in c.index} - set(s.channels)
     if missing:

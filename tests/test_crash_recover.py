@@ -130,3 +130,40 @@ def test_recover_rejects_non_mcap(tmp_path: Path) -> None:
     p = tmp_path / "x.mcap"
     p.write_bytes(b"hello world, not mcap")
     assert main(["replay", "recover", str(p), "-o", str(tmp_path / "y.mcap")]) == 1
+
+
+def test_info_and_solve_read_a_cut_off_file(tmp_path: Path, capsys) -> None:
+    from hexapose.daemon.cli import main
+    from hexapose.replay.synth import make_log
+
+    path, _, _ = make_log(tmp_path / "src", seconds=0.6, rate=500, chunk_seconds=0.05)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.8)])
+    capsys.readouterr()
+    assert main(["replay", "info", str(cut), "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert not d["finished"] and "record" in d["problem"]
+    assert 0 < d["topics"][fmt.TOPIC_RX]["count"] < 1500
+    assert main(["replay", "solve", str(cut), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["recorded_solves_unmatched"] <= 1 and max(r["max_abs_difference"].values()) <= 1e-12
+
+
+def test_recover_drops_a_damaged_chunk(tmp_path: Path) -> None:
+    """A torn last chunk (bytes overwritten, length intact) fails its CRC and is left out."""
+    from hexapose.replay.synth import make_log
+
+    path, _, _ = make_log(tmp_path / "src", seconds=0.6, rate=500, chunk_seconds=0.05)
+    s = scan(path)
+    last = s.chunks[-1]
+    data = bytearray(path.read_bytes())
+    mid = (last.data_start + last.data_start + last.data_len) // 2
+    data[mid : mid + 64] = bytes(64)
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    for verify in ("tail", "all"):
+        res = recover(bad, tmp_path / f"fixed-{verify}.mcap", verify=verify)
+        assert res.bad_chunks == 1 and res.messages == s.messages - last.messages
+        with open(tmp_path / f"fixed-{verify}.mcap", "rb") as f:
+            assert sum(1 for _ in SeekingReader(f).iter_messages()) == res.messages
