@@ -6,7 +6,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 SOURCES := pyproject.toml $(shell find solvers daemon replay dbc -type f \( -name '*.py' -o -name '*.toml' -o -name '*.dbc' -o -name '*.json' \) 2>/dev/null)
 
-.PHONY: test test-systemd test-host test-vcan demo install-dev bench clean install install-venv install-files install-units install-config
+.PHONY: test test-systemd test-host test-vcan demo install-dev bench accuracy clean install install-venv install-files install-units install-config
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,10 @@ demo: $(VENV)/.installed
 
 bench: $(VENV)/.installed
 	$(VENV)/bin/hexapose bench all
+
+## accuracy: the accuracy study of general-6-6 into accuracy-out/ (README "Accuracy study"; plots need hexapose[plots])
+accuracy: $(VENV)/.installed
+	$(VENV)/bin/hexapose accuracy --geometry general-6-6 --out accuracy-out
 
 ## install-dev: editable install for working on the code
 install-dev: $(VENV)/bin/python
