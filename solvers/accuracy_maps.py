@@ -55,7 +55,7 @@ def _margins(geometry: Geometry, pos: Array, quat: Array) -> dict[str, Array]:
     return out
 
 
-def compute_maps(geometry: Geometry, config: Any, grid: int = 25, draws: int = 3) -> dict[str, Any]:
+def compute_maps(geometry: Geometry, config: Any, grid: int = 25, draws: int = 10) -> dict[str, Any]:
     """Margin maps (x-y and roll-pitch) and error maps (x-y, with noise) at the geometry's encoder bits."""
     box = config.box or geometry.workspace
     bits = geometry.sensors.encoder_bits
