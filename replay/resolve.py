@@ -17,8 +17,10 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
+from bisect import bisect_right
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
@@ -396,12 +398,18 @@ def resolve(
     return rep
 
 
+_SOLUTION_RE = re.compile(rb'"solution":\{"status":"(\w+)","method":(?:"(\w*)"|null),"pose":(?:null|\{"position":\[([^\]]*)\],"quaternion":\[([^\]]*)\]\})')
+_SAMPLE_RE = re.compile(rb'"sample":(-?\d+|null)[,}]')
+_FRESH_RE = re.compile(rb'"fresh":(true|false)[,}]')
+
+
 def _solution_records(log: Log) -> list[tuple[int, dict[str, Any]]]:
     """(log time, {"sample", "fresh", "solution": {"status", "method", "pose"}}) of the fresh solves.
 
-    The few fields needed are cut out of each record with bytes.find (key order
-    of the daemon's record and of Solution.to_dict); a record of another shape
-    is parsed with json.loads."""
+    The records of a chunk are joined into one newline-separated text (compact
+    JSON has no raw newline) and the few fields needed are cut out by regular
+    expressions run over that text once (key order of Solution.to_dict:
+    status, method, pose); a record of another shape is parsed with json.loads."""
     import json
 
     cid = log.channel_id(fmt.TOPIC_SOLUTION)
@@ -414,19 +422,38 @@ def _solution_records(log: Log) -> list[tuple[int, dict[str, Any]]]:
             continue
         data = log.scan.chunk_data(c)
         mv = memoryview(data)
-        for t, off in idx.tolist():
-            length = int.from_bytes(mv[off + 1 : off + 9], "little")
-            raw = data[off + 31 : off + 9 + length]
-            rec = _fast_solution(raw)
-            if rec is None:
-                if b'"solution":{' not in raw:
-                    continue  # not a fresh solve (cached re-publish, stale, no data)
-                rec = json.loads(raw)
-                if not rec.get("fresh", True) or rec.get("solution") is None:
-                    continue
-            elif rec is _NOT_FRESH:
+        times = idx[:, 0].tolist()
+        offs = idx[:, 1].tolist()
+        raws = [data[o + 31 : o + 9 + int.from_bytes(mv[o + 1 : o + 9], "little")] for o in offs]
+        blob = b"\n".join(raws)
+        starts = list(itertools.accumulate((len(r) + 1 for r in raws[:-1]), initial=0))
+        hit = np.zeros(len(raws), bool)
+        sample: dict[int, bytes] = {}
+        fresh: dict[int, bytes] = {}
+        for m in _SAMPLE_RE.finditer(blob):
+            sample.setdefault(bisect_right(starts, m.start()) - 1, m.group(1))
+        for m in _FRESH_RE.finditer(blob):
+            fresh.setdefault(bisect_right(starts, m.start()) - 1, m.group(1))
+        for m in _SOLUTION_RE.finditer(blob):
+            k = bisect_right(starts, m.start()) - 1
+            if hit[k] or k not in sample:
                 continue
-            out.append((t, rec))
+            hit[k] = True
+            if fresh.get(k, b"true") != b"true":
+                continue
+            g1, g3 = sample[k], m.group(3)
+            pose = None
+            if g3 is not None:
+                pose = {"position": [float(x) for x in g3.split(b",")], "quaternion": [float(x) for x in m.group(4).split(b",")]}
+            g2 = m.group(2)
+            out.append((times[k], {"sample": None if g1 == b"null" else int(g1), "fresh": True, "solution": {"status": m.group(1).decode(), "method": g2.decode() if g2 else None, "pose": pose}}))
+        for k in np.flatnonzero(~hit).tolist():
+            raw = raws[k]
+            if b'"solution":{' not in raw:
+                continue  # not a fresh solve (cached re-publish, stale, no data)
+            rec = json.loads(raw)
+            if rec.get("fresh", True) and rec.get("solution") is not None:
+                out.append((times[k], rec))
     out.sort(key=lambda x: x[0])
     return out
 
