@@ -76,6 +76,16 @@ def test_networkd_creates_vcan0(boot: dict) -> None:
     assert any("99-boottest-bogus.network" in line and "BogusKey" in line for line in boot["networkd_journal"]), log
 
 
+def test_enabled_unit_starts_at_boot_after_the_interface(boot: dict) -> None:
+    """`systemctl enable hexapose`: the boot starts it (multi-user.target), only once vcan0 exists,
+    and it reaches READY with no sensor data yet (the simulator starts later)."""
+    b = boot["boot"]
+    print(f"\nboot: vcan0 device at {b['device_active_us'] / 1e6:.2f} s, hexapose starting {b['service_starting_us'] / 1e6:.2f} s, READY {b['service_ready_us'] / 1e6:.2f} s (guest monotonic)")
+    assert b["unit"]["UnitFileState"] == "enabled" and "multi-user.target" in b["wanted_by"], b
+    assert b["unit"]["ActiveState"] == "active" and b["unit"]["NRestarts"] == "0", b
+    assert 0 < b["device_active_us"] <= b["service_starting_us"] < b["service_ready_us"], b
+
+
 def test_start_ready_and_watchdog_fed(boot: dict) -> None:
     """`systemctl start` returns with the unit active: READY=1 arrived, STATUS= set, WATCHDOG=1 flowing."""
     start = boot["start"]
@@ -151,8 +161,9 @@ def test_stop_is_clean_and_leaves_a_readable_mcap(boot: dict) -> None:
     assert reader["returncode"] == 0, reader
     assert reader["summary"] is True, "no summary: the file was not closed"
     assert sum(reader["topics"].values()) > 0, reader
-    if mcap["replay_available"]:  # `hexapose replay info` (replay issue) reads it too
-        assert mcap["replay_info"]["returncode"] == 0, mcap["replay_info"]
+    assert mcap["replay_available"], "hexapose replay is not installed"
+    info = mcap["replay_info"]
+    assert info["returncode"] == 0 and "finished" in info["stdout"], info
 
 
 def test_realtime_dropin(boot: dict) -> None:

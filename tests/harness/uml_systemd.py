@@ -59,6 +59,7 @@ PACKAGES = (
 )
 DEFAULT_CACHE = Path(os.environ.get("HEXAPOSE_UML_CACHE", "/var/cache/hexapose-uml-rootfs"))
 # What make install needs from the repository (the rest is tests and tooling).
+GUEST_RATE_HZ = 100.0  # loop and simulator rate inside the guest (see prepare_boot)
 SOURCE_ITEMS = ("Makefile", "pyproject.toml", "README.md", "solvers", "daemon", "replay", "dbc", "systemd")
 
 
@@ -295,6 +296,19 @@ def prepare_boot(root: Path, standin: bool = False) -> None:
     (root / "etc/systemd/network/99-boottest-bogus.network").write_text(
         "# boot test only\n[Match]\nName=boottest-none0\n\n[CAN]\nBogusKey=1\n"
     )
+    # The guest has one slow CPU (UML is uniprocessor and every system call is a ptrace round
+    # trip): a 500 Hz simulator plus a 500 Hz daemon saturate it, the loop misses every deadline,
+    # stops feeding the watchdog (by design) and is restarted.  Both run at GUEST_RATE_HZ here;
+    # this is the only change to the installed configuration.
+    conf = root / "etc/hexapose/hexapose.toml"
+    text, n = re.subn(r"(?m)^rate_hz = [0-9.]+", f"rate_hz = {GUEST_RATE_HZ:.1f}", conf.read_text())
+    if n != 1:
+        raise HarnessError(f"{conf}: expected one 'rate_hz = ...' line in [loop], found {n}")
+    conf.write_text(text)
+    (boottest / "rate_hz").write_text(f"{GUEST_RATE_HZ:g}\n")
+    # Enabled as the README says (systemctl enable: [Install] WantedBy=multi-user.target), so the
+    # boot itself starts it, ordered after vcan0 by the installed drop-in.
+    _run(["chroot", str(root), "systemctl", "enable", "hexapose.service"], "systemctl enable hexapose (chroot)", timeout=60, env=_chroot_env())
     (boottest / "mode").write_text("standin\n" if standin else "real\n")
 
 

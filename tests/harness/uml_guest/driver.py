@@ -26,7 +26,8 @@ MODE = open("/boottest/mode").read().strip()  # "real" or "standin"
 VENV = "/opt/hexapose/venv"
 UNIT = "hexapose.service"
 LOGS = "/var/log/private/hexapose"  # LogsDirectory= with DynamicUser=yes
-SIM_CMD = [f"{VENV}/bin/hexapose", "sim", "--interface", "socketcan", "--channel", "vcan0"]
+RATE_HZ = open("/boottest/rate_hz").read().strip()  # the guest's loop rate, set by the harness
+SIM_CMD = [f"{VENV}/bin/hexapose", "sim", "--interface", "socketcan", "--channel", "vcan0", "--rate", RATE_HZ]
 R: dict = {"mode": MODE, "errors": [], "ok": False}
 
 
@@ -94,6 +95,20 @@ def step_interface() -> None:
 
 
 SIM: subprocess.Popen | None = None
+
+
+def step_boot() -> None:
+    """hexapose.service came up during boot (enabled), after vcan0 appeared, before any sensor data."""
+    dev = "sys-subsystem-net-devices-vcan0.device"
+    d = dict(l.split("=", 1) for l in sh("systemctl", "show", dev, "-p", "ActiveEnterTimestampMonotonic").stdout.splitlines() if "=" in l)
+    u = show("ActiveState", "UnitFileState", "InactiveExitTimestampMonotonic", "ActiveEnterTimestampMonotonic", "ExecMainStartTimestampMonotonic", "StatusText", "NRestarts")
+    R["boot"] = {
+        "unit": u,
+        "device_active_us": int(d.get("ActiveEnterTimestampMonotonic", "0") or 0),
+        "service_starting_us": int(u.get("InactiveExitTimestampMonotonic", "0") or 0),
+        "service_ready_us": int(u.get("ActiveEnterTimestampMonotonic", "0") or 0),
+        "wanted_by": sh("systemctl", "show", UNIT, "-p", "WantedBy", "--value").stdout.strip(),
+    }
 
 
 def start_sim() -> subprocess.Popen | None:
@@ -288,15 +303,6 @@ def step_realtime() -> None:
     with open(src) as fi, open(dst, "w") as fo:
         fo.write(fi.read())
     sh("systemctl", "daemon-reload")
-    # The guest has one slow CPU on which the 500 Hz loop alone is nearly saturated (it reaches
-    # ~320 Hz).  Saturated and SCHED_FIFO, it would leave the simulator and the status client 5 %
-    # of the CPU (RT throttling): stale data, a status call that times out.  That is what the
-    # drop-in's comment warns about; here the loop runs at 100 Hz for this phase.
-    conf = "/etc/hexapose/hexapose.toml"
-    original = open(conf).read()
-    assert "rate_hz = 500.0" in original, "example config changed: adapt the boot test"
-    with open(conf, "w") as fh:
-        fh.write(original.replace("rate_hz = 500.0", "rate_hz = 100.0", 1))
     try:
         r = sh("systemctl", "start", UNIT, timeout=120)
         pid = main_pid()
@@ -320,8 +326,6 @@ def step_realtime() -> None:
         stop = sh("systemctl", "stop", UNIT, timeout=60)
         R["realtime"]["stop"] = {"returncode": stop.returncode, "show": show("ActiveState", "Result")}
     finally:
-        with open(conf, "w") as fh:
-            fh.write(original)
         os.unlink(dst)
         sh("systemctl", "daemon-reload")
 
@@ -342,6 +346,7 @@ def main() -> None:
     try:
         for name, step in (
             ("interface", step_interface),
+            ("boot", step_boot),
             ("sim", lambda: None),
             ("start", step_start),
             ("sandbox", step_sandbox),
