@@ -57,23 +57,24 @@ def fetch(path: str, timeout: float) -> tuple[int, dict[str, Any] | None, str]:
 
 def _do_status(args: argparse.Namespace) -> int:
     path = args.socket or default_socket_path()
-    while True:
-        code, doc, msg = fetch(path, args.timeout)
-        if args.watch and not args.json and sys.stdout.isatty():
-            sys.stdout.write("\x1b[H\x1b[2J")
-        if doc is None:
-            print(msg, file=sys.stderr if not args.watch else sys.stdout)
-        elif args.json:
-            print(json.dumps(doc, indent=None if args.watch else 2))
-        else:
-            print(format_status(doc))
-        sys.stdout.flush()
-        if not args.watch:
-            return code
-        try:
+    code = EXIT_NOT_RUNNING
+    try:
+        while True:
+            code, doc, msg = fetch(path, args.timeout)
+            if args.watch and not args.json and sys.stdout.isatty():
+                sys.stdout.write("\x1b[H\x1b[2J")
+            if doc is None:
+                print(msg, file=sys.stderr if not args.watch else sys.stdout)
+            elif args.json:
+                print(json.dumps(doc, indent=None if args.watch else 2))
+            else:
+                print(format_status(doc))
+            sys.stdout.flush()
+            if not args.watch:
+                return code
             time.sleep(args.watch)
-        except KeyboardInterrupt:
-            return code
+    except KeyboardInterrupt:  # --watch ends with Ctrl-C: the exit code of the last poll
+        return code
 
 
 def _ms(s: dict[str, Any] | None) -> str:

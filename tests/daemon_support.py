@@ -119,10 +119,13 @@ class DaemonThread:
     def __init__(self, config: DaemonConfig, **kw: Any):
         self.ticks: list[TickOutput] = []
         self._lock = threading.Lock()
+        self.hook: Callable[[TickOutput], None] | None = None  # runs inside every tick (fault injection)
 
         def on_tick(out: TickOutput, t_send: float) -> None:
             with self._lock:
                 self.ticks.append(out)
+            if self.hook is not None:
+                self.hook(out)
 
         ch = config.bus.channel
         kw.setdefault("bus_factory", lambda: can.Bus(interface="virtual", channel=ch))

@@ -206,3 +206,53 @@ def test_bus_failure_reopens_with_backoff_and_resumes() -> None:
             assert d["bus"]["state"] == "active"
     finally:
         sensors.stop()
+
+
+def test_watchdog_only_while_ticks_are_on_time(short_dir: Path) -> None:
+    """Every tick made late (a 3 ms stall at 500 Hz): the loop is alive but stops feeding the
+    watchdog; back on time, WATCHDOG=1 resumes."""
+    ch = channel_name()
+    cfg = make_config(ch)
+    g = cfg.geometry.geometry
+    home = Pose(g.home_position, g.home_quaternion)
+    nsock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    nsock.bind(str(short_dir / "notify"))
+    nsock.settimeout(0.05)
+    notifier = Notifier(environ={"NOTIFY_SOCKET": str(short_dir / "notify"), "WATCHDOG_USEC": "40000"})  # ping every 20 ms
+    pings: list[float] = []
+    halt = threading.Event()
+
+    def listen() -> None:
+        while not halt.is_set():
+            try:
+                if nsock.recv(4096).decode() == "WATCHDOG=1":
+                    pings.append(time.monotonic())
+            except TimeoutError:
+                continue
+
+    listener = threading.Thread(target=listen, daemon=True)
+    listener.start()
+    sensors = Sensors(g, ch)
+    sensors.start()
+    try:
+        with DaemonThread(cfg, solve=home_solver(home), notifier=notifier) as dt:
+            dt.wait_for(lambda t: len(pings) >= 3)
+            misses0 = dt.daemon.state.diag.deadline_misses
+            dt.hook = lambda out: time.sleep(0.003)  # every tick now ends after its slot
+            time.sleep(0.1)
+            slow_from = time.monotonic()
+            time.sleep(0.5)
+            slow_to = time.monotonic()
+            dt.hook = None
+            during = [p for p in pings if slow_from <= p <= slow_to]
+            assert during == []
+            assert dt.daemon.state.diag.deadline_misses - misses0 >= 50
+            end = time.monotonic() + 10
+            while not any(p > slow_to for p in pings) and time.monotonic() < end:
+                time.sleep(0.01)
+            assert any(p > slow_to for p in pings)
+    finally:
+        halt.set()
+        listener.join(2)
+        sensors.stop()
+        nsock.close()

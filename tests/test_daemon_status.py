@@ -150,3 +150,33 @@ def test_cli_exit_code_bad_reply(sock_path: Path) -> None:
 def test_format_status_shows_pose_and_diagnostics() -> None:
     text = format_status(doc(True))
     assert "position" in text and "+0.700000" in text and "500" in text and "recorder" in text
+
+
+def test_watch_polls_until_interrupted(sock_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    n = {"calls": 0}
+
+    def provider() -> dict[str, Any]:
+        n["calls"] += 1
+        return doc(n["calls"] % 2 == 0)
+
+    server = StatusServer(sock_path, provider)
+    server.start()
+    try:
+        exe = Path(sys.executable).with_name("hexapose")
+        p = subprocess.Popen([str(exe), "status", "--socket", str(sock_path), "--json", "--watch", "0.05"], stdout=subprocess.PIPE, text=True)
+        end = time.monotonic() + 20
+        while n["calls"] < 4 and time.monotonic() < end:
+            time.sleep(0.02)
+        p.send_signal(signal.SIGINT)
+        out, _ = p.communicate(timeout=20)
+    finally:
+        server.close()
+    docs = [json.loads(line) for line in out.splitlines() if line.strip()]
+    assert len(docs) >= 4
+    assert {d["valid"] for d in docs} == {True, False}
+    assert p.returncode in (EXIT_VALID, EXIT_INVALID)
