@@ -230,7 +230,7 @@ class Log:
             if fixed:
                 good = lens == rsize
                 if good.any():
-                    rows = data[body[good][:, None] + np.arange(rsize)[None, :]]
+                    rows = np.lib.stride_tricks.sliding_window_view(data, rsize)[body[good]]
                     parts.append(parse_frames_fixed(rows, max_data))
                 bad = np.flatnonzero(~good)
             else:

@@ -399,6 +399,7 @@ def resolve(
 
 
 _SOLUTION_RE = re.compile(rb'"solution":\{"status":"(\w+)","method":(?:"(\w*)"|null),"pose":(?:null|\{"position":\[([^\]]*)\],"quaternion":\[([^\]]*)\]\})')
+HEAD = 1024
 _SAMPLE_RE = re.compile(rb'"sample":(-?\d+|null)[,}]')
 _FRESH_RE = re.compile(rb'"fresh":(true|false)[,}]')
 
@@ -425,8 +426,11 @@ def _solution_records(log: Log) -> list[tuple[int, dict[str, Any]]]:
         times = idx[:, 0].tolist()
         offs = idx[:, 1].tolist()
         raws = [data[o + 31 : o + 9 + int.from_bytes(mv[o + 1 : o + 9], "little")] for o in offs]
-        blob = b"\n".join(raws)
-        starts = list(itertools.accumulate((len(r) + 1 for r in raws[:-1]), initial=0))
+        # everything needed sits in the first HEAD bytes of the daemon's record (the
+        # solver's candidates and residuals follow); a record cut short there simply
+        # does not match and goes to json.loads
+        blob = b"\n".join([r[:HEAD] for r in raws])
+        starts = list(itertools.accumulate((min(len(r), HEAD) + 1 for r in raws[:-1]), initial=0))
         hit = np.zeros(len(raws), bool)
         sample: dict[int, bytes] = {}
         fresh: dict[int, bytes] = {}

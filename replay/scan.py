@@ -45,6 +45,9 @@ except ImportError:  # pragma: no cover
     _lz4 = None  # type: ignore[assignment]
 
 
+CACHE_BYTES = 256 * 2**20
+"""Decompressed chunk data a Scan keeps for further passes (bytes)."""
+
 TAIL_CHECKED = 3
 """Complete chunks at the end of a file whose CRC scan(verify="tail") checks."""
 
@@ -103,6 +106,8 @@ class Scan:
     bad_chunks: int = 0
     loose_messages: int = 0  # messages outside chunks (not supported; counted)
     _buf: Any = field(default=None, repr=False)
+    _cache: dict[int, bytes] = field(default_factory=dict, repr=False)
+    _cached: int = 0
 
     @property
     def messages(self) -> int:
@@ -130,10 +135,20 @@ class Scan:
         return memoryview(self._buf)[start:end]
 
     def chunk_data(self, chunk: ChunkInfo) -> bytes:
-        """The uncompressed records of a chunk."""
-        return _decompress(chunk.compression, self._buf[chunk.data_start : chunk.data_start + chunk.data_len], chunk.uncompressed_size)
+        """The uncompressed records of a chunk (kept in memory while the cache
+        holds less than CACHE_BYTES, so several passes decompress once)."""
+        key = chunk.start
+        data = self._cache.get(key)
+        if data is None:
+            data = _decompress(chunk.compression, self._buf[chunk.data_start : chunk.data_start + chunk.data_len], chunk.uncompressed_size)
+            if self._cached + len(data) <= CACHE_BYTES:
+                self._cache[key] = data
+                self._cached += len(data)
+        return data
 
     def close(self) -> None:
+        self._cache.clear()
+        self._cached = 0
         buf, self._buf = self._buf, None
         if isinstance(buf, mmap.mmap):
             buf.close()
