@@ -16,8 +16,9 @@ from conftest import random_poses
 from hexapose.solvers import METHODS, Geometry, Measurement, Pose, Status, inverse_kinematics, solve, solve_batch
 
 finite = st.floats(min_value=-10.0, max_value=10.0, allow_nan=False, allow_infinity=False)
-length = st.floats(min_value=1e-6, max_value=5.0, allow_nan=False, allow_infinity=False)
-angle = st.floats(min_value=-4.0, max_value=4.0, allow_nan=False, allow_infinity=False)
+# mostly inside the example machines' ranges (legs 0.3..1.3 m, encoders +-1.2 rad), sometimes anywhere
+length = st.one_of(st.floats(min_value=0.3, max_value=1.3), st.floats(min_value=1e-6, max_value=5.0))
+angle = st.one_of(st.floats(min_value=-1.2, max_value=1.2), st.floats(min_value=-4.0, max_value=4.0))
 
 
 @st.composite
@@ -51,6 +52,51 @@ def test_arbitrary_measurements_never_crash(m: Measurement, gname: str, method: 
             dof = len(s.residuals) if not s.refined else None
             assert dof is None or s.cost < 1e3
         assert np.all(np.isfinite(ik.lengths))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    method=st.sampled_from(["six_angles", "four_angles", "three_angles", "lengths_only"]),
+    which=st.lists(st.sampled_from(["L1", "L2", "L3", "L4", "L5", "L6", "t1_1", "t2_1", "t1_2", "t2_2", "t1_3", "t2_3"]), min_size=1, max_size=3, unique=True),
+    size=st.floats(min_value=-0.3, max_value=0.3),
+)
+def test_perturbed_readings_never_a_wrong_unique_pose(seed: int, method: str, which: list[str], size: float) -> None:
+    """Real readings with some sensors pushed off by up to 0.3 m / 0.3 rad: never a crash, and a
+    'unique' pose is either the truth or fits every reading within the noise."""
+    g = GEOMS["general-6-6"]
+    pose = random_poses(g, 1, seed=seed)[0]
+    m = inverse_kinematics(g, pose).with_angles({1: ("t1", "t2"), 2: ("t1", "t2"), 3: ("t1", "t2")})
+    L = list(m.lengths)
+    ang = {k: list(v) for k, v in m.angles.items()}
+    for name in which:
+        if name[0] == "L":
+            L[int(name[1]) - 1] += size
+        else:
+            ang[int(name[3])][int(name[1]) - 1] += size
+    if method == "four_angles":
+        ang.pop(3)
+    if method == "three_angles":
+        ang.pop(3)
+        ang[2][1] = None
+    try:
+        meas = Measurement(L, {k: tuple(v) for k, v in ang.items()})
+    except Exception:
+        return  # a non-positive length is rejected by Measurement itself
+    prior = pose if method == "lengths_only" else None
+    s = solve(g, meas, method, prior=prior)
+    if s.status is Status.UNIQUE:
+        # the claimed fit is real: every reading predicted at the pose matches within a few sigma
+        # (chi2 <= T means no weighted residual above sqrt(T) ~ 6.3 sigma)
+        ik = inverse_kinematics(g, s.pose)  # type: ignore[arg-type]
+        assert max(abs(a - b) for a, b in zip(ik.lengths, meas.lengths)) < 1e-5
+        for leg, (t1, t2) in meas.angles.items():
+            assert abs(ik.angles[leg][0] - t1) < 1e-3
+            assert t2 is None or abs(ik.angles[leg][1] - t2) < 1e-3  # type: ignore[operator]
+        present = {f"L{i}" for i in range(1, 7)} | {f"t{k}_{leg}" for leg, pair in meas.angles.items() for k in (1, 2) if pair[k - 1] is not None}
+        if abs(size) > 1e-3 and set(which) & present:
+            # a real fault this big is never absorbed silently by the closed forms
+            raise AssertionError(f"{which} off by {size} reported unique: {s.message}")
 
 
 @settings(max_examples=150, deadline=None)
