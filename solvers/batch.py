@@ -1,3 +1,5 @@
+# mypy: disable-error-code="index,arg-type,misc,attr-defined,assignment,dict-item,operator,var-annotated"
+# (numpy's stubs type np.where / np.nonzero / boolean masks too loosely for this array code)
 """`solve_batch`: N measurements at once, vectorised with numpy (for replay and studies).
 
 The same pipeline as :func:`hexapose.solvers.solve` (see :mod:`.solving`),

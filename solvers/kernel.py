@@ -38,7 +38,7 @@ TWO_PI = 2.0 * math.pi
 # --------------------------------------------------------------------------- rotations
 
 
-def quat_to_mat(q: Sequence[float]) -> Mat:
+def quat_to_mat(q: Any) -> Mat:
     """Row-major rotation of a unit quaternion (w, x, y, z)."""
     w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
     n = math.sqrt(w * w + x * x + y * y + z * z)
@@ -164,7 +164,7 @@ class Consts:
         self.ell = max(1e-3, sum(math.sqrt(x * x + y * y + z * z) for x, y, z in self.b) / 6.0)
         self.pairs: dict[tuple[int, int], Any] = {}
         self.passive: Any = None  # built lazily by methods.passive_consts
-        self.extra: dict[str, Any] = {}
+        self.extra: dict[Any, Any] = {}  # small per-geometry caches (gate plans, method resolution)
 
 
 _CACHE: "weakref.WeakKeyDictionary[Geometry, Consts]" = weakref.WeakKeyDictionary()

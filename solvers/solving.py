@@ -215,11 +215,9 @@ def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm) -> list:
     measurement cannot become a fit within the noise by refinement and is
     scored by its raw cost; at least the best raw candidate is always linearised.
     """
-    key = (cf.used, tuple(o.names), cf.condition)
-    plan = C.extra.get(key)
-    if plan is None:
-        kappa = 5.0 * max(1.0, cf.condition if math.isfinite(cf.condition) else 1.0)
-        sig_e = kappa / C.wE
+    key = (cf.used, o.key)
+    items = C.extra.get(key)
+    if items is None:
         items = []
         for k, nm in enumerate(o.names):
             if nm in cf.used:
@@ -229,11 +227,11 @@ def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm) -> list:
                 items.append((k, 0 if leg < 6 else 1, leg if leg < 6 else leg - 6))
             else:
                 items.append((k, 2 if nm[1] == "1" else 3, int(nm[3:]) - 1))
-        plan = (items, sig_e, kappa)
-        if len(C.extra) > 256:
+        if len(C.extra) > 4096:
             C.extra.clear()
-        C.extra[key] = plan
-    items, sig_e, kappa = plan
+        C.extra[key] = items
+    kappa = 5.0 * max(1.0, cf.condition if math.isfinite(cf.condition) else 1.0)
+    sig_e = kappa / C.wE
     # sig_l depends on the measured lengths: compare in units of one sigma_pred
     sig_l = 3.0 / C.wL + max(o.L) * sig_e
     lim_l = GATE * sig_l
