@@ -228,8 +228,10 @@ class Diagnostics:
     latency: Window = field(init=False)
     jitter: Window = field(init=False)
     tick_cpu: Window = field(init=False)
+    phase: Window = field(init=False)
 
     def __post_init__(self) -> None:
+        self.phase = Window(self.window)
         self.solve_time = Window(self.window)
         self.latency = Window(self.window)
         self.jitter = Window(self.window)

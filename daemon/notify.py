@@ -2,8 +2,9 @@
 ``notify-selfcontained-example.py``: one datagram per message to the
 ``AF_UNIX`` socket named by ``$NOTIFY_SOCKET`` (a leading ``@`` is the
 abstract namespace).  Without ``$NOTIFY_SOCKET`` every call is a no-op.
-A malformed address raises at construction; a failed send is logged and
-counted, never swallowed silently and never raised into the loop.
+A malformed address raises at construction; a failed send (including a
+receiver whose queue is full: sends never block) is logged and counted, never
+swallowed silently and never raised into the loop.
 """
 
 from __future__ import annotations
@@ -50,12 +51,15 @@ class Notifier:
         if self._sock is None:
             return False
         try:
-            self._sock.sendto(message.encode(), self._target)
+            # never block the loop: a receiver that does not read (its queue full) costs a
+            # counted failure, not a stalled tick
+            self._sock.sendto(message.encode(), socket.MSG_DONTWAIT, self._target)
             self.sent += 1
             return True
         except OSError as exc:
             self.failures += 1
-            log.warning("sd_notify to %s failed: %s", self.address, exc)
+            if self.failures == 1 or self.failures % 1000 == 0:
+                log.warning("sd_notify to %s failed (%d failures so far): %s", self.address, self.failures, exc)
             return False
 
     def ready(self, status: str = "") -> bool:

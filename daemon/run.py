@@ -50,6 +50,10 @@ BusFactory = Callable[[], can.BusABC]
 
 DATA_CUTOFF = 0.6
 """trigger "data": a slot without a new coherent set ticks at this fraction of T (stale check)."""
+EARLY = 0.5
+"""trigger "data": a slot's tick may run this fraction of T before the slot starts (a set that came late in the previous slot)."""
+MIN_GAP = 0.5
+"""trigger "data": fraction of T that at least separates two ticks."""
 PHASE_TARGET = 0.25
 """trigger "data": where in its slot (fraction of T) a sample set should complete."""
 PHASE_GAIN = 0.1
@@ -494,7 +498,11 @@ class Daemon:
                 self.request_stop("duration")
                 break
             if data_trigger:
-                self._receive(slot_start + DATA_CUTOFF * T, stop_on_fresh=True, not_before=slot_start)
+                # a set completing late in the previous slot (after that slot's tick) is
+                # solved at once, up to half a period early, but never closer than half a
+                # period to the previous tick (one tick per slot, no catch-up bursts)
+                not_before = max(slot_start - EARLY * T, self._last_tick_start + MIN_GAP * T) if k else slot_start
+                self._receive(slot_start + DATA_CUTOFF * T, stop_on_fresh=True, not_before=not_before)
             else:
                 self._receive(slot_start, stop_on_fresh=False)
             if self._stop:
@@ -515,7 +523,9 @@ class Daemon:
                 # correction (<= 5 % of T per tick): the deadlines stay absolute.
                 latest = state.assembler.latest
                 if latest is not None:
-                    err = (latest.completed - slot_start) / T - PHASE_TARGET
+                    phase = (latest.completed - slot_start) / T
+                    d.phase.push(phase)
+                    err = phase - PHASE_TARGET
                     t0 += PHASE_GAIN * max(-0.5, min(0.5, err)) * T
             self._record(out, t_send)
             if self.on_tick is not None:
@@ -674,6 +684,7 @@ class Daemon:
             "latency_ms": d.latency.summary(1e3),
             "solve_time_ms": d.solve_time.summary(1e3),
             "jitter_ms": d.jitter.summary(1e3),
+            "set_phase": d.phase.summary(1.0),
             "tick_cpu_ms": d.tick_cpu.summary(1e3),
             "watchdog": {"interval_s": self.notifier.watchdog_interval, "sent": self.notifier.sent, "failures": self.notifier.failures},
         }

@@ -84,3 +84,11 @@ def test_send_failure_is_counted_not_raised(tmp_path: Path) -> None:
     n = Notifier(environ={"NOTIFY_SOCKET": str(tmp_path / "gone.sock")})
     assert not n.ready()
     assert n.failures == 1 and n.sent == 0
+
+
+def test_a_receiver_that_does_not_read_never_blocks_the_sender(listener) -> None:  # type: ignore[no-untyped-def]
+    path, s = listener
+    n = Notifier(environ={"NOTIFY_SOCKET": path})
+    sent = sum(n.status(f"line {i}") for i in range(2000))  # far more than a datagram queue holds
+    assert n.failures > 0 and sent == n.sent < 2000  # returned (did not block), the overflow counted
+    assert recv(s) == "STATUS=line 0"

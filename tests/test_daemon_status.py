@@ -170,13 +170,13 @@ def test_watch_polls_until_interrupted(sock_path: Path) -> None:
         exe = Path(sys.executable).with_name("hexapose")
         p = subprocess.Popen([str(exe), "status", "--socket", str(sock_path), "--json", "--watch", "0.05"], stdout=subprocess.PIPE, text=True)
         end = time.monotonic() + 20
-        while n["calls"] < 4 and time.monotonic() < end:
+        while n["calls"] < 5 and time.monotonic() < end:
             time.sleep(0.02)
         p.send_signal(signal.SIGINT)
         out, _ = p.communicate(timeout=20)
     finally:
         server.close()
     docs = [json.loads(line) for line in out.splitlines() if line.strip()]
-    assert len(docs) >= 4
+    assert len(docs) >= 3  # the last poll may be cut by the interrupt
     assert {d["valid"] for d in docs} == {True, False}
     assert p.returncode in (EXIT_VALID, EXIT_INVALID)
