@@ -209,8 +209,8 @@ def test_options_left_out_are_explained() -> None:
         assert settings.get(key), key
     assert "PrivateNetwork" not in settings
     assert re.search(r"^# NOT PrivateNetwork=", text, re.M)
-    for absent in ("RestrictFileSystems=", "SocketBindDeny=", "DeviceAllow="):
-        assert absent.rstrip("=") not in settings
+    for absent in ("RestrictFileSystems=", "SocketBindDeny=", "DeviceAllow=", "RestrictNetworkInterfaces=", "RootDirectory=/RootImage="):
+        assert not set(absent.rstrip("=").split("=/")) & set(settings), absent
         assert re.search(rf"^# Not {re.escape(absent)}", text, re.M), absent
 
 
