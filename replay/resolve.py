@@ -400,6 +400,7 @@ def resolve(
 
 _SOLUTION_RE = re.compile(rb'"solution":\{"status":"(\w+)","method":(?:"(\w*)"|null),"pose":(?:null|\{"position":\[([^\]]*)\],"quaternion":\[([^\]]*)\]\})')
 HEAD = 1024
+SHORT = 256
 _SAMPLE_RE = re.compile(rb'"sample":(-?\d+|null)[,}]')
 _FRESH_RE = re.compile(rb'"fresh":(true|false)[,}]')
 
@@ -434,10 +435,13 @@ def _solution_records(log: Log) -> list[tuple[int, dict[str, Any]]]:
         hit = np.zeros(len(raws), bool)
         sample: dict[int, bytes] = {}
         fresh: dict[int, bytes] = {}
-        for m in _SAMPLE_RE.finditer(blob):
-            sample.setdefault(bisect_right(starts, m.start()) - 1, m.group(1))
-        for m in _FRESH_RE.finditer(blob):
-            fresh.setdefault(bisect_right(starts, m.start()) - 1, m.group(1))
+        # "sample" and "fresh" come first in the daemon's record: search the first bytes only
+        heads = b"\n".join([r[:SHORT] for r in raws])
+        hstarts = list(itertools.accumulate((min(len(r), SHORT) + 1 for r in raws[:-1]), initial=0))
+        for m in _SAMPLE_RE.finditer(heads):
+            sample.setdefault(bisect_right(hstarts, m.start()) - 1, m.group(1))
+        for m in _FRESH_RE.finditer(heads):
+            fresh.setdefault(bisect_right(hstarts, m.start()) - 1, m.group(1))
         for m in _SOLUTION_RE.finditer(blob):
             k = bisect_right(starts, m.start()) - 1
             if hit[k] or k not in sample:
