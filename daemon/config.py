@@ -298,17 +298,17 @@ def config_from_dict(data: Mapping[str, Any], *, source: str = "<dict>", base_di
     options = b.get("options", {})
     if not isinstance(options, Mapping):
         raise ConfigError(f"expected a table, got {_tname(options)}", file=source, key="bus.options")
-    dbc = v.opt_str(b, "bus.dbc", None)
+    dbc = v.opt_text(b, "bus.dbc", None)
     if dbc:
         dbc_path = _resolve(dbc, base_dir)
         if not Path(dbc_path).is_file():
             raise ConfigError(f"DBC file not found: {dbc_path}", file=source, key="bus.dbc")
         dbc = dbc_path
     bus = BusSection(
-        interface=v.opt_str(b, "bus.interface", None),
+        interface=v.opt_text(b, "bus.interface", None),
         channel=None if channel is None else str(channel),
-        bitrate=v.opt_int(b, "bus.bitrate", None, lo=1),
-        fd=v.bool(b, "bus.fd", False),
+        bitrate=v.opt_integer(b, "bus.bitrate", None, lo=1),
+        fd=v.flag(b, "bus.fd", False),
         dbc=dbc or None,
         reopen_min_s=v.num(b, "bus.reopen_min_s", 0.1, lo=0.001),
         reopen_max_s=v.num(b, "bus.reopen_max_s", 5.0, lo=0.001),
@@ -335,7 +335,7 @@ def config_from_dict(data: Mapping[str, Any], *, source: str = "<dict>", base_di
         },
         "solver.",
     )
-    method = v.str(s, "solver.method", "auto")
+    method = v.text(s, "solver.method", "auto")
     if method not in METHODS:
         raise ConfigError(f"unknown method {method!r} (one of {', '.join(METHODS)})", file=source, key="solver.method")
     legs_raw = s.get("legs", [])
@@ -343,13 +343,13 @@ def config_from_dict(data: Mapping[str, Any], *, source: str = "<dict>", base_di
         raise ConfigError(f"expected a list of leg numbers 1..6, got {legs_raw!r}", file=source, key="solver.legs")
     if len(set(legs_raw)) != len(legs_raw):
         raise ConfigError(f"leg listed twice: {legs_raw!r}", file=source, key="solver.legs")
-    ambiguity = v.str(s, "solver.ambiguity", "continuity")
+    ambiguity = v.text(s, "solver.ambiguity", "continuity")
     if ambiguity not in AMBIGUITY_POLICIES:
         raise ConfigError(f"expected one of {', '.join(AMBIGUITY_POLICIES)}, got {ambiguity!r}", file=source, key="solver.ambiguity")
     solver = SolverSection(
         method=method,
         legs=tuple(sorted(legs_raw)),
-        refine=v.bool(s, "solver.refine", True),
+        refine=v.flag(s, "solver.refine", True),
         length_sigma=v.opt_num(s, "solver.length_sigma", None, positive=True),
         passive_sigma=v.opt_num(s, "solver.passive_sigma", None, positive=True),
         encoder_sigma=v.opt_num(s, "solver.encoder_sigma", None, positive=True),
@@ -362,8 +362,8 @@ def config_from_dict(data: Mapping[str, Any], *, source: str = "<dict>", base_di
     # [geometry]
     g = t["geometry"]
     v.keys(g, {"file", "example"}, "geometry.")
-    gfile = v.opt_str(g, "geometry.file", None)
-    gexample = v.opt_str(g, "geometry.example", None)
+    gfile = v.opt_text(g, "geometry.file", None)
+    gexample = v.opt_text(g, "geometry.example", None)
     if gfile and gexample:
         raise ConfigError("give either 'file' or 'example', not both", file=source, key="geometry.file")
     if gexample:
@@ -392,7 +392,7 @@ def config_from_dict(data: Mapping[str, Any], *, source: str = "<dict>", base_di
     # [loop]
     lp = t["loop"]
     v.keys(lp, {"rate_hz", "max_sample_age_ms", "trigger", "sched_priority", "cpu_affinity", "window"}, "loop.")
-    trigger = v.str(lp, "loop.trigger", "data")
+    trigger = v.text(lp, "loop.trigger", "data")
     if trigger not in TRIGGERS:
         raise ConfigError(f"expected one of {', '.join(TRIGGERS)}, got {trigger!r}", file=source, key="loop.trigger")
     cpus = lp.get("cpu_affinity", [])
@@ -402,41 +402,41 @@ def config_from_dict(data: Mapping[str, Any], *, source: str = "<dict>", base_di
         rate_hz=v.num(lp, "loop.rate_hz", 500.0, lo=1.0, hi=20000.0),
         max_sample_age_ms=v.opt_num(lp, "loop.max_sample_age_ms", None, positive=True),
         trigger=trigger,
-        sched_priority=v.int(lp, "loop.sched_priority", 0, lo=0, hi=99),
+        sched_priority=v.integer(lp, "loop.sched_priority", 0, lo=0, hi=99),
         cpu_affinity=tuple(cpus),
-        window=v.int(lp, "loop.window", 4096, lo=16, hi=1_000_000),
+        window=v.integer(lp, "loop.window", 4096, lo=16, hi=1_000_000),
     )
 
     # [outputs]
     o = t["outputs"]
     v.keys(o, {"pose", "status", "heartbeat", "heartbeat_hz"}, "outputs.")
     outputs = OutputsSection(
-        pose=v.bool(o, "outputs.pose", True),
-        status=v.bool(o, "outputs.status", True),
-        heartbeat=v.bool(o, "outputs.heartbeat", True),
+        pose=v.flag(o, "outputs.pose", True),
+        status=v.flag(o, "outputs.status", True),
+        heartbeat=v.flag(o, "outputs.heartbeat", True),
         heartbeat_hz=v.num(o, "outputs.heartbeat_hz", 10.0, lo=0.01, hi=1000.0),
     )
 
     # [recording]
     r = t["recording"]
     v.keys(r, {"enabled", "directory", "rotate_size_mb", "rotate_interval_s", "retention_files", "retention_mb", "queue_size"}, "recording.")
-    rdir = v.opt_str(r, "recording.directory", None)
+    rdir = v.opt_text(r, "recording.directory", None)
     recording = RecordingSection(
-        enabled=v.bool(r, "recording.enabled", True),
+        enabled=v.flag(r, "recording.enabled", True),
         directory=_resolve(rdir, base_dir) if rdir else _default_logs(),
         rotate_size_mb=v.num(r, "recording.rotate_size_mb", 256.0, lo=0.0),
         rotate_interval_s=v.num(r, "recording.rotate_interval_s", 3600.0, lo=0.0),
-        retention_files=v.int(r, "recording.retention_files", 0, lo=0),
+        retention_files=v.integer(r, "recording.retention_files", 0, lo=0),
         retention_mb=v.num(r, "recording.retention_mb", 0.0, lo=0.0),
-        queue_size=v.int(r, "recording.queue_size", 65536, lo=16),
+        queue_size=v.integer(r, "recording.queue_size", 65536, lo=16),
     )
 
     # [status]
     st = t["status"]
     v.keys(st, {"enabled", "socket"}, "status.")
-    sock = v.opt_str(st, "status.socket", None)
+    sock = v.opt_text(st, "status.socket", None)
     status = StatusSection(
-        enabled=v.bool(st, "status.enabled", True),
+        enabled=v.flag(st, "status.enabled", True),
         socket=_resolve(sock, base_dir) if sock else default_socket_path(),
     )
     if len(status.socket.encode()) > 107:
@@ -475,35 +475,35 @@ class _Validator:
     def _err(self, key: str, want: str, got: Any) -> ConfigError:
         return ConfigError(f"expected {want}, got {_tname(got)} {got!r}", file=self.source, key=key)
 
-    def bool(self, t: Mapping[str, Any], key: str, default: bool) -> bool:
+    def flag(self, t: Mapping[str, Any], key: str, default: bool) -> bool:
         x = t.get(key.split(".")[-1], default)
         if not isinstance(x, bool):
             raise self._err(key, "true or false", x)
         return x
 
-    def str(self, t: Mapping[str, Any], key: str, default: str) -> str:
+    def text(self, t: Mapping[str, Any], key: str, default: str) -> str:
         x = t.get(key.split(".")[-1], default)
         if not isinstance(x, str):
             raise self._err(key, "a string", x)
         return x
 
-    def opt_str(self, t: Mapping[str, Any], key: str, default: str | None) -> str | None:
+    def opt_text(self, t: Mapping[str, Any], key: str, default: str | None) -> str | None:
         x = t.get(key.split(".")[-1], default)
         if x is not None and not isinstance(x, str):
             raise self._err(key, "a string", x)
         return x
 
-    def int(self, t: Mapping[str, Any], key: str, default: int, *, lo: int | None = None, hi: int | None = None) -> int:
+    def integer(self, t: Mapping[str, Any], key: str, default: int, *, lo: int | None = None, hi: int | None = None) -> int:
         x = t.get(key.split(".")[-1], default)
         if not isinstance(x, int) or isinstance(x, bool):
             raise self._err(key, "an integer", x)
         self._range(key, x, lo, hi)
         return x
 
-    def opt_int(self, t: Mapping[str, Any], key: str, default: int | None, *, lo: int | None = None) -> int | None:
+    def opt_integer(self, t: Mapping[str, Any], key: str, default: int | None, *, lo: int | None = None) -> int | None:
         if t.get(key.split(".")[-1]) is None:
             return default
-        return self.int(t, key, 0, lo=lo)
+        return self.integer(t, key, 0, lo=lo)
 
     def num(self, t: Mapping[str, Any], key: str, default: float, *, lo: float | None = None, hi: float | None = None) -> float:
         x = t.get(key.split(".")[-1], default)

@@ -39,7 +39,7 @@ class Notifier:
             self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
         usec, pid = env.get("WATCHDOG_USEC"), env.get("WATCHDOG_PID")
         on = bool(usec) and (not pid or pid == str(os.getpid()))
-        self.watchdog_interval: float | None = int(usec) / 2e6 if on and usec and int(usec) > 0 else None  # type: ignore[arg-type]
+        self.watchdog_interval: float | None = int(usec) / 2e6 if on and usec and int(usec) > 0 else None
         self._next_ping = 0.0
 
     @property

@@ -7,6 +7,8 @@ assembling them as they arrive) and runs exactly one tick:
 
 - trigger "data" (default): as soon as a newer coherent sample set is
   complete, else at 60 % of the slot (so that the tick still ends in its slot).
+  A set completing after the previous slot's tick may be solved up to T/2
+  before its slot starts; two ticks are always at least T/2 apart.
   The slot phase is locked to the sensors (sets complete ~1/4 into a slot,
   corrected by at most 5 % of T per tick), so each set is solved right away;
 - trigger "deadline": at the start of the slot.
@@ -34,7 +36,7 @@ import sys
 import threading
 import time
 from collections import Counter, deque
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import can
 
@@ -62,7 +64,7 @@ PHASE_GAIN = 0.1
 _FATAL_ERRNO = {errno_mod.ENETDOWN, errno_mod.ENODEV, errno_mod.ENXIO, errno_mod.EBADF, errno_mod.ENOTCONN, errno_mod.EPIPE}
 
 
-def _snapshot(counter: Counter[Any]) -> dict[Any, int]:
+def _snapshot(counter: Mapping[Any, int]) -> dict[Any, int]:
     """Copy a Counter another thread may be inserting into (retry on a concurrent resize)."""
     for _ in range(5):
         try:
@@ -154,7 +156,7 @@ class Daemon:
             from .bus import open_bus
         except ImportError:  # the bus helper's module not installed: python-can directly, same conventions
             return can.Bus(**b.python_can_config(), can_filters=self.can_filters())
-        return open_bus(  # type: ignore[no-any-return]
+        return open_bus(
             interface=b.interface,
             channel=b.channel,
             bitrate=b.bitrate,
