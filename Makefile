@@ -29,7 +29,7 @@ test-systemd: $(VENV)/.installed
 test-host: $(VENV)/.installed
 	$(PY) -m pytest -q -m "not vcan and not uml_systemd" tests
 
-## demo: solve the shipped example measurements with every method and print the table
+## demo: simulator + daemon on a virtual CAN bus for 10 s, live status, then rate/latency/accuracy summary
 demo: $(VENV)/.installed
 	$(VENV)/bin/hexapose demo
 

@@ -26,9 +26,8 @@ def _scenario(rate: float, fd: bool, duration: float) -> dict[str, Any]:
     from .cli_demo import run_demo
 
     logs = Path(tempfile.mkdtemp(prefix="hexapose-bench-"))
-    window = int(rate * (duration + 5)) + 16  # the percentiles cover the whole run, not the last 4096 ticks
     try:
-        return run_demo(duration=duration, rate=rate, fd=fd, record=True, logs=logs, consumer=False, config_overrides={"loop": {"window": window}})
+        return run_demo(duration=duration, rate=rate, fd=fd, record=True, logs=logs, consumer=False)
     finally:
         shutil.rmtree(logs, ignore_errors=True)
 
@@ -46,7 +45,7 @@ def run(quick: bool) -> list[dict[str, Any]]:
             f"({rec.get('dropped', 0)} dropped), {duration:g} s, {s['ticks']} ticks"
         )
         lat = s["latency_ms"]
-        cpu = s["tick_cpu_ms"]
+        cpu = s["tick_cpu_ms"]  # the daemon's sliding window: the last 4096 ticks
         daemon_cpu_s = s["process_cpu_s"] - (s["sim_cpu_s"] if s["sim_cpu_s"] == s["sim_cpu_s"] else 0.0)
         per_tick_all_us = 1e6 * daemon_cpu_s / ticks
         out += [

@@ -224,7 +224,13 @@ def run_demo(
 
     sim.generate_sample = generate_and_remember  # type: ignore[method-assign]
     checker = PoseChecker(consumer_bus, Codec.from_dbc(config.bus.dbc, fd=fd), truth)  # type: ignore[arg-type]
-    daemon = Daemon(config)
+    latencies: list[float] = []
+
+    def on_tick(out: Any, t_send: float) -> None:
+        if out.fresh and out.newest_rx == out.newest_rx:  # the whole run's latencies (the daemon keeps a window)
+            latencies.append(t_send - out.newest_rx)
+
+    daemon = Daemon(config, on_tick=on_tick)
     stop_live = threading.Event()
 
     def live_loop() -> None:
@@ -291,7 +297,7 @@ def run_demo(
         "deadline_misses": d["deadline_misses"],
         "skipped_slots": d["skipped_slots"],
         "status_counts": d["status_counts"],
-        "latency_ms": d["latency_ms"],
+        "latency_ms": {**_pct(latencies, 1e3), "window": d["latency_ms"]},
         "solve_time_ms": d["solve_time_ms"],
         "tick_cpu_ms": d["tick_cpu_ms"],
         "loop_cpu_percent": 100.0 * daemon.loop_cpu / daemon.loop_wall if daemon.loop_wall else 0.0,

@@ -86,16 +86,26 @@ class Window:
         return self._buf[: self._n].copy()
 
     def summary(self, scale: float = 1.0) -> dict[str, float | int | None]:
-        """p50 / p99 / max over the window and the all-time max, times `scale`."""
-        v = self._buf[: self._n]
-        if self._n == 0:
+        """p50 / p99 / max over the window and the all-time max, times `scale`.
+
+        Percentiles by linear interpolation between order statistics (numpy's
+        default), from one sort: cheap enough for the status socket."""
+        n = self._n
+        if n == 0:
             return {"n": 0, "p50": None, "p99": None, "max": None, "max_ever": None}
-        p50, p99 = np.percentile(v, [50, 99])
+        v = np.sort(self._buf[:n])
+
+        def q(f: float) -> float:
+            x = f * (n - 1)
+            i = int(x)
+            j = min(i + 1, n - 1)
+            return float(v[i] + (v[j] - v[i]) * (x - i))
+
         return {
-            "n": self._n,
-            "p50": float(p50) * scale,
-            "p99": float(p99) * scale,
-            "max": float(v.max()) * scale,
+            "n": n,
+            "p50": q(0.50) * scale,
+            "p99": q(0.99) * scale,
+            "max": float(v[n - 1]) * scale,
             "max_ever": self.max_ever * scale,
         }
 

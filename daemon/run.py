@@ -556,8 +556,8 @@ class Daemon:
             else:
                 self.notifier.watchdog(end)
                 k += 1
-            if end >= self._next_status_notify:
-                self._periodic(end)
+            if end >= self._next_status_notify and (slot_end - end >= min(5e-4, 0.4 * T) or end - self._next_status_notify > 1.0):
+                self._periodic(end)  # once a second, in a tick that left slack (postponed at most 1 s)
             # The next slot's receive starts now: frames completing a set before that slot
             # begins count for it (one tick per slot).
         self.loop_cpu = time.thread_time() - cpu0
