@@ -174,7 +174,7 @@ def step_status() -> None:
         r = sh(f"{VENV}/bin/hexapose", "status", "--json", timeout=20)
         return r if r.returncode == 0 else None
 
-    r, waited = wait_for(valid, 20, 0.5)
+    r, waited = wait_for(valid, 60, 0.5)  # up to 17 s seen on a loaded machine
     last = r or sh(f"{VENV}/bin/hexapose", "status", "--json", timeout=20)
     try:
         doc = json.loads(last.stdout)
@@ -314,7 +314,7 @@ def step_realtime() -> None:
                 threads[tid] = str(exc)
         status = None
         if MODE == "real":  # a valid pose again, now computed by a SCHED_FIFO loop
-            status, _ = wait_for(lambda: (x := sh(f"{VENV}/bin/hexapose", "status", "--json", timeout=20)).returncode == 0 and x, 30, 0.5)
+            status, _ = wait_for(lambda: (x := sh(f"{VENV}/bin/hexapose", "status", "--json", timeout=20)).returncode == 0 and x, 60, 0.5)
             status = status or sh(f"{VENV}/bin/hexapose", "status", "--json", timeout=20)
         R["realtime"] = {
             "start_returncode": r.returncode,
