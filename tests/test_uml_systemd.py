@@ -120,6 +120,8 @@ def test_status_socket_reports_a_valid_pose(boot: dict) -> None:
     assert st["json"]["config"]["bus"]["channel"] == "vcan0"  # make install CAN_INTERFACE=vcan0 set it
     assert st["json"]["diagnostics"]["bus"]["state"] == "active"
     assert list(st["socket_modes"].values()) == ["0o660"], st["socket_modes"]
+    nobody = st["as_nobody"]
+    assert nobody["returncode"] != 0 and "ermission denied" in nobody["stderr"] + nobody["stdout"], nobody
 
 
 def test_watchdog_restarts_a_frozen_loop(boot: dict) -> None:

@@ -181,6 +181,9 @@ def step_status() -> None:
     except ValueError:
         doc = None
     R["status"] = {"returncode": last.returncode, "waited_s": waited, "json": doc, "stderr": last.stderr[-2000:]}
+    # Anyone outside root and group hexapose is kept out (socket 0660 in a 0750 directory).
+    other = sh("setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", f"{VENV}/bin/hexapose", "status", "--json", timeout=30)
+    R["status"]["as_nobody"] = {"returncode": other.returncode, "stderr": other.stderr[-500:], "stdout": other.stdout[-200:]}
     socks = glob.glob("/run/hexapose/*.sock")
     R["status"]["socket_modes"] = {s: oct(os.stat(s).st_mode & 0o777) for s in socks}
 
