@@ -469,7 +469,7 @@ class Recorder:
                 add(dg, t, fmt.dumps(rec), t)
             by[kind] += 1
             n += 1
-            if not n & 127:
+            if not n & 31:
                 self._written += n
                 self._file_messages += n
                 n = 0
