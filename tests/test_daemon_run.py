@@ -95,9 +95,10 @@ def _until_code(argv: list[str], code: int, timeout: float = 10.0) -> bool:
     return False
 
 
-def test_stale_within_two_ticks_and_recovery() -> None:
+@pytest.mark.parametrize("trigger", ["data", "deadline"])
+def test_stale_within_two_ticks_and_recovery(trigger: str) -> None:
     ch = channel_name()
-    cfg = make_config(ch)
+    cfg = make_config(ch, loop={"trigger": trigger})
     g = cfg.geometry.geometry
     home = Pose(g.home_position, g.home_quaternion)
     sensors = Sensors(g, ch)
@@ -109,7 +110,8 @@ def test_stale_within_two_ticks_and_recovery() -> None:
             ticks = dt.wait_for(lambda t: t[-1].status == "stale")
             last_fresh = max(i for i, x in enumerate(ticks) if x.fresh)
             first_stale = next(i for i, x in enumerate(ticks) if i > last_fresh and x.status == "stale")
-            assert first_stale - last_fresh <= 2
+            # "deadline" ticks at slot starts, so a set can be up to a slot older when it is solved
+            assert first_stale - last_fresh <= (2 if trigger == "data" else 3)
             assert all(x.valid for x in ticks[last_fresh:first_stale])
             n = len(dt.snapshot())
             sensors.resume()
@@ -256,3 +258,26 @@ def test_watchdog_only_while_ticks_are_on_time(short_dir: Path) -> None:
         listener.join(2)
         sensors.stop()
         nsock.close()
+
+
+@pytest.mark.parametrize(
+    "can_id, data, state",
+    [
+        (0x004, bytes([0, 0x20, 0, 0, 0, 0, 0, 0]), "error_passive"),  # CAN_ERR_CRTL, RX passive
+        (0x004, bytes([0, 0x08, 0, 0, 0, 0, 0, 0]), "error_warning"),  # CAN_ERR_CRTL, TX warning
+        (0x040, bytes(8), "bus_off"),  # CAN_ERR_BUSOFF
+        (0x100, bytes(8), "active"),  # CAN_ERR_RESTARTED
+    ],
+)
+def test_error_frames_are_counted_and_give_the_bus_state(can_id: int, data: bytes, state: str) -> None:
+    """SocketCAN error frames (linux/can/error.h): counted, the controller state reported,
+    never decoded as data."""
+    from hexapose.daemon.run import Daemon
+
+    d = Daemon(make_config(channel_name()), bus_factory=lambda: None, recorder=None)  # type: ignore[arg-type,return-value]
+    d.bus_state = "active" if state != "active" else "bus_off"
+    msg = can.Message(arbitration_id=can_id, data=data, is_error_frame=True, is_extended_id=False)
+    assert d._on_message(msg, 0.0) is False
+    assert d.error_frames == 1 and d.frames_received == 1
+    assert d.bus_state == state
+    assert d.diagnostics()["bus"]["error_frames"] == 1
