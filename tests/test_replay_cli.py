@@ -312,3 +312,34 @@ def test_play_sends_frames_in_order_with_their_spacing(synthetic) -> None:
     # with a perfect clock the last frame goes out exactly at its recorded offset / speed (no accumulated drift)
     assert fake_now[0] == pytest.approx(0.01 + (times[-1] - times[0]) / 1e9 / 2.0, abs=1e-9)
     assert res["late_max_us"] == pytest.approx(0.0, abs=1e-3)
+
+
+def test_solve_with_another_geometry_file(synthetic, tmp_path: Path, capsys) -> None:
+    """--geometry: the same machine with one platform joint moved 1 mm gives poses that differ (and says so)."""
+    import tomllib
+
+    from hexapose.solvers import example_path
+
+    path, stand, _ = synthetic
+    text = example_path("general-6-6").read_text()
+    data = tomllib.loads(text)
+    same = tmp_path / "same.toml"
+    same.write_text(text)
+    d = _json(capsys, ["replay", "solve", str(path), "--geometry", str(same), "--json"])
+    assert max(d["max_abs_difference"].values()) <= 1e-12
+    assert len(data["leg"]) == 6
+    # a copy with leg 4's platform joint shifted by 1 mm along x
+    import re
+
+    legs = [m.start() for m in re.finditer(r"^\[\[leg\]\]", text, re.M)]
+    block_start = legs[3]
+    block_end = legs[4] if len(legs) > 4 else len(text)
+    block = text[block_start:block_end]
+    m = re.search(r"platform\s*=\s*\[\s*([-0-9.eE+]+)", block)
+    assert m is not None
+    x = float(m.group(1))
+    new_block = block[: m.start(1)] + repr(x + 1e-3) + block[m.end(1):]
+    other = tmp_path / "moved.toml"
+    other.write_text(text[:block_start] + new_block + text[block_end:])
+    d = _json(capsys, ["replay", "solve", str(path), "--geometry", str(other), "--json"])
+    assert d["compared"] > 0 and max(d["max_abs_difference"].values()) > 1e-5
