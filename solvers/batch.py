@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -367,6 +367,8 @@ class _CF:
         self.condition = np.full(M, np.nan)
         self.fail = np.full(M, OK, dtype=np.int8)
         self.message = np.full(M, "", dtype=object)
+        self.roots_p: Array | None = None  # three_angles: (M, slot, root, 3), both rotation roots per B_j
+        self.roots_R: Array | None = None
 
 
 def _roots_b(C: K.Consts, pc: Mth.PairConsts, L: Array, Bi: Array, Bj: Array):  # type: ignore[no-untyped-def]
@@ -552,6 +554,8 @@ def _cf_three(C: K.Consts, G: Geometry, lay: _Layout, L: Array, t1: Array, t2: A
     half = np.arccos(ratio)
     conds = [cond_cs]
     sub_fail, sub_msg = [], []
+    roots_p = np.full((M, 2, 2, 3), np.nan)
+    roots_R = np.full((M, 2, 2, 3, 3), np.nan)
     for slot, sign in enumerate((1.0, -1.0)):
         tt = base + sign * half
         s2, c2 = np.sin(tt)[:, None], np.cos(tt)[:, None]
@@ -569,11 +573,14 @@ def _cf_three(C: K.Consts, G: Geometry, lay: _Layout, L: Array, t1: Array, t2: A
         pick = np.where(m1 < m0, 1, 0)
         out.p[:, slot] = p[np.arange(M), pick]
         out.R[:, slot] = R[np.arange(M), pick]
+        roots_p[:, slot], roots_R[:, slot] = p, R
         out.valid[:, slot] = good
         out.used[np.nonzero(good)[0], k[good]] = True
     # compact: a row whose first root failed but second succeeded has its candidate in slot 0
     shift = ~out.valid[:, 0] & out.valid[:, 1]
     out.p[shift, 0], out.R[shift, 0] = out.p[shift, 1], out.R[shift, 1]
+    roots_p[shift, 0], roots_R[shift, 0] = roots_p[shift, 1], roots_R[shift, 1]
+    out.roots_p, out.roots_R = roots_p, roots_R
     out.valid[shift, 0], out.valid[shift, 1] = True, False
     none = (fail == OK) & ~out.valid[:, 0]
     # like the single form, report the failure of the last root tried
@@ -647,98 +654,119 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
     dof = lay.n - 6
     T = K.chi2_threshold(dof)
     meas_r = meas[rows]
-    two = nvalid >= 2
-    keep_J = False  # J and the factor are recomputed for the (rare) inconsistent rows instead of kept for all
     n = lay.n
-    # per-candidate linearisation results, filled only where a candidate is linearised
-    st = [
-        {"res": np.zeros((M, n)), "dx": np.zeros((M, 6)), "ok": np.zeros(M, dtype=bool), "rr": np.full(M, np.inf),
-         "chi2": np.full(M, np.inf), "step": np.full(M, np.inf), "J": np.zeros((M, n, 6)) if keep_J else None,
-         "L": np.zeros((M, 6, 6)) if keep_J else None}
-        for _ in range(2)
-    ]  # fmt: skip
+    slots_p = cf.p[rows]
+    slots_R = cf.R[rows]
 
-    def linearise(slot: int, sel: np.ndarray) -> None:
-        if sel.size == 0:
+    def blank(m: int) -> dict[str, Any]:
+        return {"res": np.zeros((m, n)), "dx": np.zeros((m, 6)), "ok": np.zeros(m, dtype=bool), "rr": np.full(m, np.inf),
+                "chi2": np.full(m, np.inf), "step": np.full(m, np.inf), "g": np.zeros(m, dtype=bool)}  # fmt: skip
+
+    def lin_into(d: dict[str, Any], where: np.ndarray, sel: np.ndarray, p: Array, R: Array) -> None:
+        """Linearise poses p, R (rows sel of this chunk) into d at positions `where`."""
+        if where.size == 0:
             return
-        lb = _LinB(C, G, lay, meas_r[sel], cf.p[rows[sel], slot], cf.R[rows[sel], slot])
-        d = st[slot]
-        d["res"][sel], d["dx"][sel], d["ok"][sel] = lb.res, lb.dx, lb.ok
-        d["rr"][sel], d["chi2"][sel], d["step"][sel] = lb.rr, lb.chi2_lin, lb.step
-        if keep_J:
-            d["J"][sel], d["L"][sel] = lb.J, lb.L
+        lb = _LinB(C, G, lay, meas_r[sel], p, R)
+        d["res"][where], d["dx"][where], d["ok"][where] = lb.res, lb.dx, lb.ok
+        d["rr"][where], d["chi2"][where], d["step"][where] = lb.rr, lb.chi2_lin, lb.step
 
-    t = np.nonzero(two)[0]
-    ga = np.zeros(t.size, dtype=bool)
-    gb = np.zeros(t.size, dtype=bool)
-    if t.size:
-        meas_t = meas_r[t]
-        pa, Ra = cf.p[rows[t], 0], cf.R[rows[t], 0]
-        pb, Rb = cf.p[rows[t], 1], cf.R[rows[t], 1]
-        # gate (solving._gated)
-        kappa = 5.0 * np.maximum(1.0, np.where(np.isfinite(cf.condition[rows[t]]), cf.condition[rows[t]], 1.0))
+    def pair_eval(sel: np.ndarray, pa: Array, Ra: Array, pb: Array, Rb: Array) -> tuple[dict[str, Any], dict[str, Any]]:
+        """solving._gated on two candidates per row (rows sel): gate, then linearise only the kept ones.
+
+        A gated candidate is stored as its raw score: rr = chi2 = masked raw cost, step = inf, ok = False."""
+        m = sel.size
+        meas_t = meas_r[sel]
+        kappa = 5.0 * np.maximum(1.0, np.where(np.isfinite(cf.condition[rows[sel]]), cf.condition[rows[sel]], 1.0))
         sig_e = kappa / C.wE
         sig_l = 3.0 / C.wL + meas_t[:, :6].max(axis=1) * sig_e
-        lim = np.empty((t.size, n))
+        lim = np.empty((m, n))
         for k, nm in enumerate(lay.names):
             if nm[0] == "L":
                 lim[:, k] = S.GATE * sig_l * (C.wL if k < 6 else C.wP)
             else:
                 lim[:, k] = S.GATE * sig_e * C.wE
-        lim = np.where(cf.used[rows[t]], np.inf, lim)
+        used = cf.used[rows[sel]]
+        lim = np.where(used, np.inf, lim)
         ra = _weighted_residuals(lay, meas_t, _predict(C, G, lay, pa, Ra, False)[0])
         rb = _weighted_residuals(lay, meas_t, _predict(C, G, lay, pb, Rb, False)[0])
         ga = np.any(np.abs(ra) > lim, axis=1)
         gb = np.any(np.abs(rb) > lim, axis=1)
-        unused = ~cf.used[rows[t]]
-        ra, rb = ra * unused, rb * unused  # a gated candidate is scored on the measurements the closed form did not use
+        ra, rb = ra * ~used, rb * ~used  # a gated candidate is scored on the measurements the closed form did not use
         rra, rrb = _dot(ra, ra), _dot(rb, rb)
         both = ga & gb
         ga = np.where(both, ~(rra <= rrb), ga)  # the best raw one (first on ties) is linearised
         gb = np.where(both, rra <= rrb, gb)
-    lin_a = np.ones(M, dtype=bool)
-    lin_a[t] = ~ga
-    linearise(0, np.nonzero(lin_a)[0])
-    linearise(1, t[~gb])
-    A, B = st
+        out = []
+        for g_, r_, rr_, p_, R_ in ((ga, ra, rra, pa, Ra), (gb, rb, rrb, pb, Rb)):
+            d = blank(m)
+            keep = np.nonzero(~g_)[0]
+            lin_into(d, keep, sel[keep], p_[keep], R_[keep])
+            gi = np.nonzero(g_)[0]
+            d["res"][gi], d["rr"][gi], d["chi2"][gi], d["g"][gi] = r_[gi], rr_[gi], rr_[gi], True
+            out.append(d)
+        return out[0], out[1]
+
+    def take(dst: dict[str, Any], src: dict[str, Any], at: np.ndarray, mask: np.ndarray | None = None) -> None:
+        for key in dst:
+            dst[key][at] = src[key] if mask is None else src[key][mask]
+
+    two = nvalid >= 2
+    t = np.nonzero(two)[0]
+    u = np.nonzero(~two)[0]
+    slot_data = [blank(M), blank(M)]
+    pose_p = np.full((M, 2, 3), np.nan)
+    pose_R = np.full((M, 2, 3, 3), np.nan)
+    if cf.roots_p is not None:
+        # three_angles: per B_j point keep the rotation root with the better weighted score (solving._pick_root)
+        rp, rR = cf.roots_p[rows], cf.roots_R[rows]
+        for s in (0, 1):
+            vs = np.nonzero(cf.valid[rows, s])[0]
+            if vs.size == 0:
+                continue
+            A, B = pair_eval(vs, rp[vs, s, 0], rR[vs, s, 0], rp[vs, s, 1], rR[vs, s, 1])
+            rad = np.minimum(S.MAX_MOVE, 0.5 * _distance(ell, rp[vs, s, 0], rR[vs, s, 0], rp[vs, s, 1], rR[vs, s, 1]))
+            s0 = np.where(A["step"] > rad, A["rr"], A["chi2"])
+            s1 = np.where(B["step"] > rad, B["rr"], B["chi2"])
+            second = s1 < s0
+            chosen = {key: np.where(second.reshape((-1,) + (1,) * (A[key].ndim - 1)), B[key], A[key]) for key in A}
+            take(slot_data[s], chosen, vs)
+            pose_p[vs, s] = np.where(second[:, None], rp[vs, s, 1], rp[vs, s, 0])
+            pose_R[vs, s] = np.where(second[:, None, None], rR[vs, s, 1], rR[vs, s, 0])
+    else:
+        pose_p[:, :], pose_R[:, :] = slots_p, slots_R
+        if t.size:
+            A, B = pair_eval(t, slots_p[t, 0], slots_R[t, 0], slots_p[t, 1], slots_R[t, 1])
+            take(slot_data[0], A, t)
+            take(slot_data[1], B, t)
+        lin_into(slot_data[0], u, u, slots_p[u, 0], slots_R[u, 0])
+    A, B = slot_data
     ambiguous = np.zeros(M, dtype=bool)
     radius = np.full(M, S.MAX_MOVE)
-    pick = np.zeros(M, dtype=bool)  # best is candidate 1
-    b_lin = lin_a.copy()
+    pick = np.zeros(M, dtype=bool)  # best is slot 1
     alt_p = np.full((M, 3), np.nan)
     alt_R = np.full((M, 3, 3), np.nan)
     if t.size:
-        sep = _distance(ell, pa, Ra, pb, Rb)
-        rad = np.minimum(S.MAX_MOVE, 0.5 * sep)
-        sa = np.where(ga | (A["step"][t] > rad), np.where(ga, rra, A["rr"][t]), A["chi2"][t])
-        sb = np.where(gb | (B["step"][t] > rad), np.where(gb, rrb, B["rr"][t]), B["chi2"][t])
+        pa, Ra, pb, Rb = pose_p[t, 0], pose_R[t, 0], pose_p[t, 1], pose_R[t, 1]
+        rad = np.minimum(S.MAX_MOVE, 0.5 * _distance(ell, pa, Ra, pb, Rb))
+        sa = np.where(A["step"][t] > rad, A["rr"][t], A["chi2"][t])
+        sb = np.where(B["step"][t] > rad, B["rr"][t], B["chi2"][t])
         pick_b = sb < sa
         pick[t] = pick_b
         radius[t] = rad
         runner = np.where(pick_b, sa, sb)
         ambiguous[t] = (dof > 0) & (runner <= T)
-        b_lin[t] = np.where(pick_b, ~gb, ~ga)
         alt_p[t] = np.where(pick_b[:, None], pa, pb)
         alt_R[t] = np.where(pick_b[:, None, None], Ra, Rb)
     # the best candidate's data
     slot = pick.astype(np.intp)
-    bp = cf.p[rows, slot]
-    bR = cf.R[rows, slot]
+    bp = pose_p[np.arange(M), slot]
+    bR = pose_R[np.arange(M), slot]
     sel1 = pick[:, None]
     b_res = np.where(sel1, B["res"], A["res"])
     b_dx = np.where(sel1, B["dx"], A["dx"])
     b_ok = np.where(pick, B["ok"], A["ok"])
     b_chi2 = np.where(pick, B["chi2"], A["chi2"])
-    b_J = np.where(pick[:, None, None], B["J"], A["J"]) if keep_J else None
-    b_L = np.where(pick[:, None, None], B["L"], A["L"]) if keep_J else None
-    if t.size:
-        # a gated best (not linearised) cannot be refined; it is scored by its raw misfit
-        gsel = ~b_lin[t]
-        gt = t[gsel]
-        if gt.size:
-            b_chi2[gt] = np.where(pick_b[gsel], rrb[gsel], rra[gsel])
-            b_res[gt] = np.where(pick_b[gsel, None], rb[gsel], ra[gsel])
-            b_ok[gt] = False
+    b_lin = ~np.where(pick, B["g"], A["g"])
     has_dx = b_ok & b_lin
     res_final = None
     if refine:

@@ -46,6 +46,8 @@ class ClosedForm:
     condition: float = math.nan
     status: Status | None = None  # set when no candidate: DEGENERATE or NO_SOLUTION
     message: str = ""
+    groups: list[list[tuple[Vec, Mat]]] = field(default_factory=list)
+    """three_angles: both rotation roots per B_j point; the caller keeps one per group by its weighted score."""
 
 
 def _sub(a: Vec, b: Vec) -> Vec:
@@ -275,7 +277,10 @@ def three_angles(C: Consts, o: Obs, i: int, j: int) -> ClosedForm:
     B_j lies on the circle (centre a_j, normal v'_j, radius rho_j) and on the
     sphere (centre B_i, radius |b_i - b_j|): (q.w') cos t2 + (q.u) sin t2 = c,
     two roots t2, two B_j; each is solved as four_angles and keeps its better
-    root (by the remaining lengths), so at most two candidates.
+    root, so at most two candidates.  ``groups`` holds both roots per B_j (the
+    caller keeps the root with the better weighted score, see
+    solving.select); ``candidates`` the root that fits the remaining lengths
+    best (unweighted), for callers without the weights.
     condition = the larger of the circle-sphere and the four_angles figures.
     """
     why = check_encoder(o, i, True)
@@ -312,6 +317,7 @@ def three_angles(C: Consts, o: Obs, i: int, j: int) -> ClosedForm:
     cands: list[tuple[Vec, Mat]] = []
     conds = [cond_cs]
     used_k: set[int] = set()
+    groups: list[list[tuple[Vec, Mat]]] = []
     last: ClosedForm | None = None
     for t2 in (base + half, base - half):
         s2, c2 = math.sin(t2), math.cos(t2)
@@ -326,11 +332,12 @@ def three_angles(C: Consts, o: Obs, i: int, j: int) -> ClosedForm:
         # keep the root that fits the lengths of the legs not used so far best
         best = min(pair, key=lambda pr: _length_misfit(C, o, pr[0], pr[1], (i, j, k)))
         cands.append(best)
+        groups.append(list(pair))
     if not cands:
         assert last is not None
         return last
     used = {f"L{i + 1}", f"L{j + 1}", f"t1_{i + 1}", f"t2_{i + 1}", f"t1_{j + 1}"} | {f"L{k + 1}" for k in used_k}
-    return ClosedForm(cands, frozenset(used), max(conds))
+    return ClosedForm(cands, frozenset(used), max(conds), groups=groups)
 
 
 def _length_misfit(C: Consts, o: Obs, p: Vec, R: Mat, skip: tuple[int, ...]) -> float:

@@ -252,6 +252,24 @@ def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm) -> list:
     return [r if r is not None else _Lin(C, o, *cf.candidates[k]) for k, r in enumerate(raws)]
 
 
+def _radius2(C: K.Consts, a: tuple[K.Vec, K.Mat], b: tuple[K.Vec, K.Mat]) -> float:
+    """Branch radius of two candidates: min(MAX_MOVE, half their distance)."""
+    p0, p1 = a[0], b[0]
+    dp = math.sqrt((p0[0] - p1[0]) ** 2 + (p0[1] - p1[1]) ** 2 + (p0[2] - p1[2]) ** 2)
+    # |dp| is a lower bound of the distance: skip the rotation angle when it already decides
+    sep = dp if dp >= 2 * MAX_MOVE else distance(C, a, b)
+    return min(MAX_MOVE, 0.5 * sep)
+
+
+def _pick_root(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, pair: list[tuple[K.Vec, K.Mat]]) -> "_Lin | _Raw":
+    """three_angles: of the two rotation roots found for one B_j, the one with the better weighted score."""
+    two = _gated(C, o, Mth.ClosedForm(list(pair), cf.used, cf.condition))
+    rad = _radius2(C, pair[0], pair[1])
+    s0 = two[0].rr if two[0].step > rad else two[0].chi2_lin
+    s1 = two[1].rr if two[1].step > rad else two[1].chi2_lin
+    return two[0] if s0 <= s1 else two[1]
+
+
 # --------------------------------------------------------------------------- method choice
 
 
@@ -409,26 +427,23 @@ def solve(
 
 def select(C: K.Consts, o: K.Obs, method: str, cf: Mth.ClosedForm, refine: bool, max_iterations: int, tol: float) -> Solution:
     """Steps 2-4 of the module docstring on the closed form's candidates."""
-    n = len(cf.candidates)
-    if n == 1:
+    if cf.groups:
+        lins = [_pick_root(C, o, cf, g) for g in cf.groups]
+    elif len(cf.candidates) == 1:
         lins = [_Lin(C, o, *cf.candidates[0])]
     else:
         lins = _gated(C, o, cf)
+    n = len(lins)
     radii = [MAX_MOVE] * n
     if n > 1:
         if n == 2:
-            p0, p1 = lins[0].p, lins[1].p
-            dp = math.sqrt((p0[0] - p1[0]) ** 2 + (p0[1] - p1[1]) ** 2 + (p0[2] - p1[2]) ** 2)
-            # |dp| is a lower bound of the distance: skip the rotation angle when it already decides
-            sep = dp if dp >= 2 * MAX_MOVE else distance(C, (lins[0].p, lins[0].R), (lins[1].p, lins[1].R))
-            radii = [min(MAX_MOVE, 0.5 * sep)] * 2
+            radii = [_radius2(C, (lins[0].p, lins[0].R), (lins[1].p, lins[1].R))] * 2
         else:
             for a in range(n):
                 sep = min(distance(C, (lins[a].p, lins[a].R), (lins[b].p, lins[b].R)) for b in range(n) if b != a)
                 radii[a] = min(MAX_MOVE, 0.5 * sep)
         for a in range(n):
-            if lins[a].step > radii[a]:
-                lins[a].score = lins[a].rr
+            lins[a].score = lins[a].rr if lins[a].step > radii[a] else lins[a].chi2_lin
         order = sorted(range(n), key=lambda k: lins[k].score)
     else:
         order = [0]

@@ -212,3 +212,22 @@ def test_shipped_example_measurements_solve() -> None:
         text = (resources.files("hexapose.solvers.geometries") / f"{name}.measurement.json").read_text()
         s = solve(GEOMS[name], Measurement.from_json(text))
         assert s.status is Status.UNIQUE, (name, s.message)
+
+
+def test_three_angles_keeps_the_root_with_the_better_weighted_score(planar9: Geometry) -> None:
+    """Regression: on planar-9-leg (legs 1 + 3, 12-bit encoders) the unweighted length misfit used to keep
+    the wrong rotation root for the true B3 point in ~0.3 % of noisy samples, losing the true pose
+    (flagged inconsistent).  Picking the root by its weighted least-squares score keeps it."""
+    from hexapose.solvers.noise import NoiseModel, apply_noise
+
+    d = planar9.to_dict()
+    d["sensors"]["encoder_bits"] = 12
+    d["sensors"]["encoder_sigma"] = 2 * math.pi / 2**12 / math.sqrt(12)
+    g = Geometry.from_dict(d)
+    noise = NoiseModel.from_geometry(g)
+    rng = np.random.default_rng(12)
+    for pose in random_poses(g, 1500, seed=5):
+        m = apply_noise(g, inverse_kinematics(g, pose).with_angles({1: ("t1", "t2"), 3: ("t1",)}), noise, rng)
+        s = solve(g, m, "three_angles", legs=(1, 3))
+        assert s.status is Status.UNIQUE, s.message
+        assert s.pose.distance(pose)[0] < 1e-4  # type: ignore[union-attr]
