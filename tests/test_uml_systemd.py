@@ -179,5 +179,16 @@ def test_realtime_dropin(boot: dict) -> None:
     assert rt["stop"]["returncode"] == 0 and rt["stop"]["show"]["Result"] == "success", rt["stop"]
 
 
+def test_static_user_for_operators(boot: dict) -> None:
+    """README: `useradd --system --user-group hexapose` makes systemd run the service as that user,
+    with the earlier recordings handed over, and group members can query the status socket."""
+    su = boot["static_user"]
+    assert su["useradd"] == 0 and su["start"] == 0, su
+    assert su["main_uid"] == su["uid"] < 1000, su  # the static system user, not a 61184.. transient one
+    assert su["as_member"]["returncode"] == 0, su["as_member"]
+    assert su["log_owners"] == [su["uid"]], su  # systemd chowned the LogsDirectory= contents
+    assert su["stop"] == 0 and su["userdel"] == 0, su
+
+
 def test_no_failed_units(boot: dict) -> None:
     assert boot["failed_units"] == [], boot["failed_units"]

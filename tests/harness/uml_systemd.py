@@ -277,6 +277,9 @@ def _reset_guest_state(root: Path) -> None:
 def prepare_boot(root: Path, standin: bool = False) -> None:
     """Copy the boot-test target, driver and (optionally) the stand-in daemon into the guest."""
     _reset_guest_state(root)
+    if any(line.startswith("hexapose:") for line in (root / "etc/passwd").read_text().splitlines()):
+        # an interrupted boot left the static-user phase's user behind
+        _run(["chroot", str(root), "userdel", "hexapose"], "userdel hexapose (chroot)", timeout=60, env=_chroot_env())
     units = root / "etc/systemd/system"
     for name in ("hexapose-boottest.target", "hexapose-boottest.service", "var-log-private.mount", "var-lib-private.mount"):
         shutil.copy2(GUEST_FILES / name, units / name)

@@ -333,6 +333,32 @@ def step_realtime() -> None:
         sh("systemctl", "daemon-reload")
 
 
+def step_static_user() -> None:
+    """README: with a static system user "hexapose", systemd uses it instead of a transient one,
+    hands it the existing directories, and members of group hexapose can run `hexapose status`."""
+    import grp
+    import pwd
+
+    r = sh("useradd", "--system", "--user-group", "--no-create-home", "--shell", "/usr/sbin/nologin", "hexapose")
+    out: dict = {"useradd": r.returncode, "useradd_stderr": r.stderr[-300:]}
+    R["static_user"] = out
+    try:
+        uid, gid = pwd.getpwnam("hexapose").pw_uid, grp.getgrnam("hexapose").gr_gid
+        out.update(uid=uid, gid=gid)
+        out["start"] = sh("systemctl", "start", UNIT, timeout=120).returncode
+        st = proc_status(main_pid())
+        out["main_uid"] = int(st["Uid"].split()[0]) if st else None
+        member = ["setpriv", "--reuid=65534", "--regid=65534", f"--groups={gid}", f"{VENV}/bin/hexapose", "status", "--json"]
+        ok, waited = wait_for(lambda: (x := sh(*member, timeout=30)).returncode == 0 and x, 60, 0.5)
+        last = ok or sh(*member, timeout=30)
+        out["as_member"] = {"returncode": last.returncode, "waited_s": waited, "stderr": last.stderr[-300:]}
+        logs = [os.stat(f).st_uid for f in mcap_files()]
+        out["log_owners"] = sorted(set(logs))
+        out["stop"] = sh("systemctl", "stop", UNIT, timeout=60).returncode
+    finally:
+        out["userdel"] = sh("userdel", "hexapose").returncode  # the cached guest must stay as built
+
+
 def main() -> None:
     R["uptime_at_driver_s"] = float(open("/proc/uptime").read().split()[0])
     R["systemd_version"] = sh("systemctl", "--version").stdout.splitlines()[0]
@@ -360,6 +386,7 @@ def main() -> None:
             ("stop", step_stop),
             ("mcap", step_mcap),
             ("realtime", step_realtime),
+            ("static_user", step_static_user),
         ):
             t0 = now()
             if name == "sim":
