@@ -670,7 +670,7 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
         d["res"][where], d["dx"][where], d["ok"][where] = lb.res, lb.dx, lb.ok
         d["rr"][where], d["chi2"][where], d["step"][where] = lb.rr, lb.chi2_lin, lb.step
 
-    def pair_eval(sel: np.ndarray, pa: Array, Ra: Array, pb: Array, Rb: Array) -> tuple[dict[str, Any], dict[str, Any]]:
+    def pair_eval(sel: np.ndarray, pa: Array, Ra: Array, pb: Array, Rb: Array, ensure_one: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
         """solving._gated on two candidates per row (rows sel): gate, then linearise only the kept ones.
 
         A gated candidate is stored as its raw score: rr = chi2 = masked raw cost, step = inf, ok = False."""
@@ -693,9 +693,10 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
         gb = np.any(np.abs(rb) > lim, axis=1)
         ra, rb = ra * ~used, rb * ~used  # a gated candidate is scored on the measurements the closed form did not use
         rra, rrb = _dot(ra, ra), _dot(rb, rb)
-        both = ga & gb
-        ga = np.where(both, ~(rra <= rrb), ga)  # the best raw one (first on ties) is linearised
-        gb = np.where(both, rra <= rrb, gb)
+        if ensure_one:
+            both = ga & gb
+            ga = np.where(both, ~(rra <= rrb), ga)  # the best raw one (first on ties) is linearised
+            gb = np.where(both, rra <= rrb, gb)
         out = []
         for g_, r_, rr_, p_, R_ in ((ga, ra, rra, pa, Ra), (gb, rb, rrb, pb, Rb)):
             d = blank(m)
@@ -723,7 +724,7 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
             vs = np.nonzero(cf.valid[rows, s])[0]
             if vs.size == 0:
                 continue
-            A, B = pair_eval(vs, rp[vs, s, 0], rR[vs, s, 0], rp[vs, s, 1], rR[vs, s, 1])
+            A, B = pair_eval(vs, rp[vs, s, 0], rR[vs, s, 0], rp[vs, s, 1], rR[vs, s, 1], ensure_one=False)
             rad = np.minimum(S.MAX_MOVE, 0.5 * _distance(ell, rp[vs, s, 0], rR[vs, s, 0], rp[vs, s, 1], rR[vs, s, 1]))
             s0 = np.where(A["step"] > rad, A["rr"], A["chi2"])
             s1 = np.where(B["step"] > rad, B["rr"], B["chi2"])
@@ -732,6 +733,18 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
             take(slot_data[s], chosen, vs)
             pose_p[vs, s] = np.where(second[:, None], rp[vs, s, 1], rp[vs, s, 0])
             pose_R[vs, s] = np.where(second[:, None, None], rR[vs, s, 1], rR[vs, s, 0])
+        # every root far off (a faulty sensor): linearise the best raw one so that it can be refined
+        g0 = slot_data[0]["g"] | ~cf.valid[rows, 0]
+        g1 = slot_data[1]["g"] | ~cf.valid[rows, 1]
+        allg = np.nonzero(g0 & g1)[0]
+        if allg.size:
+            rr0 = np.where(cf.valid[rows[allg], 0], slot_data[0]["rr"][allg], np.inf)
+            rr1 = np.where(cf.valid[rows[allg], 1], slot_data[1]["rr"][allg], np.inf)
+            s_best = np.where(rr1 < rr0, 1, 0)
+            for s in (0, 1):
+                at = allg[s_best == s]
+                lin_into(slot_data[s], at, at, pose_p[at, s], pose_R[at, s])
+                slot_data[s]["g"][at] = False
     else:
         pose_p[:, :], pose_R[:, :] = slots_p, slots_R
         if t.size:

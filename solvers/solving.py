@@ -205,7 +205,7 @@ class _Raw:
         self.step = math.inf
 
 
-def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm) -> list:
+def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, ensure_one: bool = True) -> list:
     """Score several candidates; only the plausible ones are linearised (the costly part).
 
     A candidate's unused measurements are compared with the uncertainty the
@@ -246,7 +246,7 @@ def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm) -> list:
             if abs(val) > (lim_l if k < 6 + len(o.P) else lim_e):
                 gated = True
         raws.append(_Raw(p, R, res) if gated else None)
-    if all(r is not None for r in raws):
+    if ensure_one and all(r is not None for r in raws):
         b = min(range(len(raws)), key=lambda k: raws[k].rr)  # type: ignore[union-attr]
         raws[b] = None
     return [r if r is not None else _Lin(C, o, *cf.candidates[k]) for k, r in enumerate(raws)]
@@ -263,7 +263,7 @@ def _radius2(C: K.Consts, a: tuple[K.Vec, K.Mat], b: tuple[K.Vec, K.Mat]) -> flo
 
 def _pick_root(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, pair: list[tuple[K.Vec, K.Mat]]) -> "_Lin | _Raw":
     """three_angles: of the two rotation roots found for one B_j, the one with the better weighted score."""
-    two = _gated(C, o, Mth.ClosedForm(list(pair), cf.used, cf.condition))
+    two = _gated(C, o, Mth.ClosedForm(list(pair), cf.used, cf.condition), ensure_one=False)
     rad = _radius2(C, pair[0], pair[1])
     s0 = two[0].rr if two[0].step > rad else two[0].chi2_lin
     s1 = two[1].rr if two[1].step > rad else two[1].chi2_lin
@@ -429,6 +429,10 @@ def select(C: K.Consts, o: K.Obs, method: str, cf: Mth.ClosedForm, refine: bool,
     """Steps 2-4 of the module docstring on the closed form's candidates."""
     if cf.groups:
         lins = [_pick_root(C, o, cf, g) for g in cf.groups]
+        if all(isinstance(x, _Raw) for x in lins):
+            # every root is far off (a faulty sensor): linearise the best raw one so that it can be refined
+            b = min(range(len(lins)), key=lambda k: lins[k].rr)
+            lins[b] = _Lin(C, o, lins[b].p, lins[b].R)
     elif len(cf.candidates) == 1:
         lins = [_Lin(C, o, *cf.candidates[0])]
     else:
