@@ -62,6 +62,17 @@ def test_unit_is_the_shipped_one(boot: dict) -> None:
     assert boot["mode"] == "real"
 
 
+def test_make_install_destdir(boot: dict) -> None:
+    """`make install DESTDIR=stage` (package builds): the staged venv names only its final paths
+    and works; the files land under the staging tree."""
+    c = boot["destdir_check"]
+    assert c["leaks"] == [], c
+    assert c["shebang"] == "#!/opt/hexapose/venv/bin/python", c
+    assert c["import_returncode"] == 0, c["import_stderr"]
+    for f in ("usr/local/lib/systemd/system/hexapose.service", "etc/systemd/network/80-can0.network", "etc/hexapose/hexapose.toml", "etc/hexapose/geometry.toml"):
+        assert f in c["files"], c["files"]
+
+
 def test_networkd_creates_vcan0(boot: dict) -> None:
     """80-vcan0.netdev + .network give an UP vcan0; networkd parses every shipped file without a warning."""
     assert boot["vcan0"]["up"], boot["vcan0"]

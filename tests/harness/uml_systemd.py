@@ -243,8 +243,36 @@ def install_hexapose(root: Path, repo: Path = REPO) -> float:
         timeout=900,
         env=env,
     )
+    # The DESTDIR variant (package builds): a staged venv must name only its final paths.
+    stage = "/var/tmp/hexapose-stage"
+    _run(["chroot", str(root), "rm", "-rf", stage], "clear staging tree", timeout=60, env=env)
+    _run(
+        ["chroot", str(root), "make", "-C", "/usr/src/hexapose", "install", f"DESTDIR={stage}", "INSTALL_PYTHON=/usr/bin/python3"],
+        "make install DESTDIR=... (chroot)",
+        timeout=900,
+        env=env,
+    )
+    staged = root / stage.lstrip("/")
+    venv = staged / "opt/hexapose/venv"
+    leaks = sorted(str(p.relative_to(staged)) for p in [*venv.joinpath("bin").iterdir(), venv / "pyvenv.cfg"] if p.is_file() and stage.encode() in p.read_bytes())
+    run = subprocess.run(["chroot", str(root), f"{stage}/opt/hexapose/venv/bin/python", "-c", "import hexapose.daemon.cli"], capture_output=True, text=True, env=env)
+    script = (venv / "bin/hexapose").read_text().splitlines()[0]
+    check = {
+        "leaks": leaks,
+        "shebang": script,
+        "import_returncode": run.returncode,
+        "import_stderr": run.stderr[-500:],
+        "files": sorted(str(p.relative_to(staged)) for p in staged.rglob("*") if p.is_file() and "venv" not in p.parts),
+    }
+    (root / "usr/src/hexapose-destdir-check.json").write_text(json.dumps(check, indent=1))
+    shutil.rmtree(staged, ignore_errors=True)
     stamp.write_text(digest)
     return time.monotonic() - t0
+
+
+def destdir_check(root: Path) -> dict:
+    """What :func:`install_hexapose` found in its `make install DESTDIR=` staging tree."""
+    return json.loads((root / "usr/src/hexapose-destdir-check.json").read_text())
 
 
 # --------------------------------------------------------------------------- booting
@@ -393,11 +421,13 @@ def run_all(standin: bool = False, cache: Path = DEFAULT_CACHE, fresh: bool | No
     try:
         with locked(root.parent / "boot.lock"):
             timings["install_s"] = install_hexapose(root)
+            check = destdir_check(root)
             prepare_boot(root, standin=standin)
             result = boot(root)
     finally:
         if fresh:  # built afresh (CI) in a temporary directory: do not leave 400 MB behind
             shutil.rmtree(root.parent, ignore_errors=True)
+    result.result["destdir_check"] = check
     timings["boot_wall_s"] = result.boot_wall_s
     timings["total_s"] = time.monotonic() - t0
     return result, timings
