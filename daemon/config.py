@@ -404,7 +404,7 @@ def config_from_dict(data: Mapping[str, Any], *, source: str = "<dict>", base_di
         trigger=trigger,
         sched_priority=v.integer(lp, "loop.sched_priority", 0, lo=0, hi=99),
         cpu_affinity=tuple(cpus),
-        window=v.integer(lp, "loop.window", 4096, lo=16, hi=1_000_000),
+        window=v.integer(lp, "loop.window", 4096, lo=16, hi=16384),  # percentiles sort it once a second in the loop
     )
 
     # [outputs]

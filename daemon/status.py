@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import socket
 import stat
@@ -86,7 +87,11 @@ class StatusServer:
                 try:
                     conn.settimeout(1.0)
                     doc = self.provider()
-                    conn.sendall(json.dumps(doc, default=_json_default, allow_nan=False).encode() + b"\n")
+                    try:
+                        text = json.dumps(doc, default=_json_default, allow_nan=False)
+                    except ValueError:  # a NaN/inf somewhere: JSON has none, send null instead
+                        text = json.dumps(_finite(doc), default=_json_default, allow_nan=False)
+                    conn.sendall(text.encode() + b"\n")
                     self.requests += 1
                 except Exception as exc:  # noqa: BLE001 - a client or a document bug must not kill the server
                     self.errors += 1
@@ -106,6 +111,17 @@ class StatusServer:
                 self.path.unlink()
         except FileNotFoundError:
             pass
+
+
+def _finite(x: Any) -> Any:
+    """A copy of a JSON-like tree with non-finite floats replaced by None."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return x
 
 
 def _json_default(x: Any) -> Any:

@@ -180,3 +180,15 @@ def test_watch_polls_until_interrupted(sock_path: Path) -> None:
     assert len(docs) >= 3  # the last poll may be cut by the interrupt
     assert {d["valid"] for d in docs} == {True, False}
     assert p.returncode in (EXIT_VALID, EXIT_INVALID)
+
+
+def test_non_finite_numbers_are_sent_as_null(sock_path: Path) -> None:
+    d = doc(True)
+    d["diagnostics"]["latency_ms"] = {"n": 1, "p50": float("nan"), "p99": float("inf"), "max": 1.0, "max_ever": 1.0}
+    server = StatusServer(sock_path, lambda: d)
+    server.start()
+    try:
+        got = query(sock_path)
+    finally:
+        server.close()
+    assert got["diagnostics"]["latency_ms"] == {"n": 1, "p50": None, "p99": None, "max": 1.0, "max_ever": 1.0}
