@@ -176,13 +176,23 @@ def test_noise_refined_matches_newton(general: Geometry, bits: int, method: str)
     assert np.all(r * 3 < c), (r, c)
 
 
-@pytest.mark.parametrize("method", ["six_angles", "four_angles", "three_angles"])
-@pytest.mark.parametrize("biased", ["L1", "L4", "L6", "t1_1", "t2_2"])
+def _fitted(method: str) -> set[str]:
+    return {f"L{i}" for i in range(1, 7)} | {f"{e}_{leg}" for leg, encs in SENSORS[method].items() for e in encs}
+
+
+# Only the sensors each method's sensor set has (three_angles has no t2 on leg 2).
+BIAS_CASES = [
+    (method, biased)
+    for method in ("six_angles", "four_angles", "three_angles")
+    for biased in ("L1", "L4", "L6", "t1_1", "t2_2")
+    if biased in _fitted(method)
+]
+
+
+@pytest.mark.parametrize("method, biased", BIAS_CASES)
 @pytest.mark.parametrize("refine", [True, False])
 def test_bias_is_inconsistent_and_named(general: Geometry, method: str, biased: str, refine: bool) -> None:
     g = with_encoders(general, 14)
-    if biased not in {f"L{i}" for i in range(1, 7)} | {f"t{k}_{leg}" for leg, e in SENSORS[method].items() for k in (1, 2)[: len(e)]}:
-        pytest.skip("sensor not present for this method")
     # 5 mm on a length; on an encoder the angle that moves its joint by 5 mm
     bias = 5e-3 if biased.startswith("L") else 5e-3 / 0.8
     noise = NoiseModel.from_geometry(g, bias={biased: bias})
