@@ -27,6 +27,7 @@ counted and reported, and reopened with exponential back-off
 from __future__ import annotations
 
 import errno as errno_mod
+import gc
 import logging
 import math
 import os
@@ -488,6 +489,11 @@ class Daemon:
         t0 = mono()
         t_stop = t0 + duration if duration is not None else math.inf
         k = 0
+        # Everything built so far (modules, DBC, geometry, codec tables) lives as long as the
+        # daemon: move it out of the collector's sight, so that a full collection during the
+        # loop only scans what the loop itself keeps (a 10-20 ms pause otherwise).
+        gc.collect()
+        gc.freeze()
         self._running = True
         cpu0, wall0 = time.thread_time(), time.perf_counter()
         self.notifier.ready(self.one_line())
