@@ -131,9 +131,19 @@ def _rotate_left(d: Array, R: Array) -> Array:
 
 
 def _distance(ell: float, p1: Array, R1: Array, p2: Array, R2: Array) -> Array:
-    rel = np.einsum("...ji,...jk->...ik", R1, R2)
-    tr = rel[..., 0, 0] + rel[..., 1, 1] + rel[..., 2, 2]
-    s = np.sqrt((rel[..., 2, 1] - rel[..., 1, 2]) ** 2 + (rel[..., 0, 2] - rel[..., 2, 0]) ** 2 + (rel[..., 1, 0] - rel[..., 0, 1]) ** 2)
+    """sqrt(abs(p1 - p2)^2 + (ell * angle(R1^T R2))^2) for (M, 3) / (M, 3, 3) poses.
+
+    Only the trace and the antisymmetric part of rel = R1^T R2 are needed:
+    six entries and the trace, summed column by column (no einsum over 3x3).
+    """
+    a = [[R1[:, j, i] for i in range(3)] for j in range(3)]  # a[j][i] = R1[j, i]
+    b = [[R2[:, j, k] for k in range(3)] for j in range(3)]
+
+    def rel(i: int, k: int) -> Array:
+        return a[0][i] * b[0][k] + a[1][i] * b[1][k] + a[2][i] * b[2][k]
+
+    tr = rel(0, 0) + rel(1, 1) + rel(2, 2)
+    s = np.sqrt((rel(2, 1) - rel(1, 2)) ** 2 + (rel(0, 2) - rel(2, 0)) ** 2 + (rel(1, 0) - rel(0, 1)) ** 2)
     ang = np.arctan2(s, tr - 1.0)
     dp = p1 - p2
     return np.sqrt(_dot(dp, dp) + (ell * ang) ** 2)
@@ -145,6 +155,29 @@ def _step_norm(ell: float, dx: Array) -> Array:
 
 def _wrap(a: Array) -> Array:
     return np.where((a > -math.pi) & (a <= math.pi), a, a - K.TWO_PI * np.floor((a + math.pi) / K.TWO_PI))
+
+
+def _quat_b(R: Array) -> Array:
+    """:func:`rotation.matrix_to_quat` of R (M, 3, 3), fast for the common rows.
+
+    Rows whose trace is the largest diagonal term (every rotation under 90 deg)
+    take Shepperd's first branch, computed on whole columns without masks; the
+    others go through matrix_to_quat.  Same formulas, same normalisation.
+    """
+    r00, r11, r22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
+    tr = r00 + r11 + r22
+    first = (tr >= r00) & (tr >= r11) & (tr >= r22)
+    s = np.sqrt(1.0 + np.where(first, tr, 0.0)) * 2
+    out = np.empty((R.shape[0], 4))
+    out[:, 0] = 0.25 * s
+    out[:, 1] = (R[:, 2, 1] - R[:, 1, 2]) / s
+    out[:, 2] = (R[:, 0, 2] - R[:, 2, 0]) / s
+    out[:, 3] = (R[:, 1, 0] - R[:, 0, 1]) / s
+    out /= np.sqrt(out[:, 0] * out[:, 0] + out[:, 1] * out[:, 1] + out[:, 2] * out[:, 2] + out[:, 3] * out[:, 3])[:, None]
+    if not np.all(first):
+        rest = np.nonzero(~first)[0]
+        out[rest] = matrix_to_quat(R[rest])
+    return out
 
 
 # --------------------------------------------------------------------------- the measurement layout of a group
@@ -180,7 +213,10 @@ def _measured(lay: _Layout, L: Array, P: Array, t1: Array, t2: Array) -> Array:
 
 
 def _predict_T(C: K.Consts, lay: _Layout, pT: Array, RT: Array, jac: bool) -> tuple[Array, Array | None]:
-    """Component-major prediction: pT (3, M), RT (3, 3, M) -> pred (n, M) and J (n, 6, M).
+    """Component-major prediction: pT (3, M), RT (3, 3, M) -> pred (n, M) and J (6, n, M).
+
+    J is parameter-major (J[a] is the contiguous (n, M) column a of every
+    row's Jacobian), so the normal equations reduce contiguous blocks.
 
     Every operation is on a contiguous (M,) array with Python-float
     coefficients: much faster than einsum over small trailing axes.
@@ -188,7 +224,7 @@ def _predict_T(C: K.Consts, lay: _Layout, pT: Array, RT: Array, jac: bool) -> tu
     M = pT.shape[1]
     n = lay.n
     pred = np.empty((n, M))
-    J = np.empty((n, 6, M)) if jac else None
+    J = np.empty((6, n, M)) if jac else None
     px, py, pz = pT[0], pT[1], pT[2]
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = RT[0, 0], RT[0, 1], RT[0, 2], RT[1, 0], RT[1, 1], RT[1, 2], RT[2, 0], RT[2, 1], RT[2, 2]
     legs = []
@@ -207,11 +243,10 @@ def _predict_T(C: K.Consts, lay: _Layout, pT: Array, RT: Array, jac: bool) -> tu
         if jac:
             inv = 1.0 / rho
             nx, ny, nz = dx * inv, dy * inv, dz * inv
-            Jr = J[row]  # type: ignore[index]
-            Jr[0], Jr[1], Jr[2] = nx, ny, nz
-            Jr[3] = qy * nz - qz * ny
-            Jr[4] = qz * nx - qx * nz
-            Jr[5] = qx * ny - qy * nx
+            J[0, row], J[1, row], J[2, row] = nx, ny, nz  # type: ignore[index]
+            J[3, row] = qy * nz - qz * ny  # type: ignore[index]
+            J[4, row] = qz * nx - qx * nz  # type: ignore[index]
+            J[5, row] = qx * ny - qy * nx  # type: ignore[index]
     row = 6 + lay.npass
     for i, kind in lay.enc_cols:
         dx, dy, dz, qx, qy, qz, rho = legs[i]
@@ -238,11 +273,10 @@ def _predict_T(C: K.Consts, lay: _Layout, pT: Array, RT: Array, jac: bool) -> tu
                 gy = k1 * u[1] - k2 * (dy - s * u[1])
                 gz = k1 * u[2] - k2 * (dz - s * u[2])
         if jac:
-            Jr = J[row]  # type: ignore[index]
-            Jr[0], Jr[1], Jr[2] = gx, gy, gz
-            Jr[3] = qy * gz - qz * gy
-            Jr[4] = qz * gx - qx * gz
-            Jr[5] = qx * gy - qy * gx
+            J[0, row], J[1, row], J[2, row] = gx, gy, gz  # type: ignore[index]
+            J[3, row] = qy * gz - qz * gy  # type: ignore[index]
+            J[4, row] = qz * gx - qx * gz  # type: ignore[index]
+            J[5, row] = qx * gy - qy * gx  # type: ignore[index]
         row += 1
     return pred, J
 
@@ -250,7 +284,7 @@ def _predict_T(C: K.Consts, lay: _Layout, pT: Array, RT: Array, jac: bool) -> tu
 def _predict(C: K.Consts, G: Geometry, lay: _Layout, p: Array, R: Array, jac: bool) -> tuple[Array, Array | None]:
     """Predicted readings (M, n) and, if jac, d(pred)/dx (M, n, 6) at poses p (M,3), R (M,3,3)."""
     pred, J = _predict_T(C, lay, np.ascontiguousarray(p.T), np.ascontiguousarray(R.transpose(1, 2, 0)), jac)
-    return pred.T, (J.transpose(2, 0, 1) if J is not None else None)
+    return pred.T, (J.transpose(2, 1, 0) if J is not None else None)
 
 
 def _weighted_residuals_T(lay: _Layout, measT: Array, predT: Array) -> Array:
@@ -309,8 +343,8 @@ class _LinB:
         RT = np.ascontiguousarray(R.transpose(1, 2, 0))
         predT, JT = _predict_T(C, lay, pT, RT, True)
         resT = _weighted_residuals_T(lay, meas.T, predT)
-        JT *= lay.w[:, None, None]  # type: ignore[operator]
-        Jc = [JT[:, a, :] for a in range(6)]  # (n, M) each
+        JT *= lay.w[None, :, None]  # type: ignore[operator]
+        Jc = [JT[a] for a in range(6)]  # (n, M) each, contiguous
         N = [[None] * 6 for _ in range(6)]
         for a in range(6):
             for b in range(a + 1):
@@ -319,7 +353,7 @@ class _LinB:
         dxT, self.ok, self.Lc = _chol_solve_T(N, g)  # type: ignore[arg-type]
         self.resT, self.JT = resT, JT
         self.res = resT.T
-        self.J = JT.transpose(2, 0, 1)
+        self.J = JT.transpose(2, 1, 0)
         self.dx = dxT.T
         self.rr = np.einsum("nm,nm->m", resT, resT)
         gdx = sum(g[a] * dxT[a] for a in range(6))
@@ -748,9 +782,12 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
     else:
         pose_p[:, :], pose_R[:, :] = slots_p, slots_R
         if t.size:
-            A, B = pair_eval(t, slots_p[t, 0], slots_R[t, 0], slots_p[t, 1], slots_R[t, 1])
-            take(slot_data[0], A, t)
-            take(slot_data[1], B, t)
+            if t.size == M:
+                slot_data = list(pair_eval(t, slots_p[:, 0], slots_R[:, 0], slots_p[:, 1], slots_R[:, 1]))
+            else:
+                A, B = pair_eval(t, slots_p[t, 0], slots_R[t, 0], slots_p[t, 1], slots_R[t, 1])
+                take(slot_data[0], A, t)
+                take(slot_data[1], B, t)
         lin_into(slot_data[0], u, u, slots_p[u, 0], slots_R[u, 0])
     A, B = slot_data
     ambiguous = np.zeros(M, dtype=bool)
@@ -759,7 +796,10 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
     alt_p = np.full((M, 3), np.nan)
     alt_R = np.full((M, 3, 3), np.nan)
     if t.size:
-        pa, Ra, pb, Rb = pose_p[t, 0], pose_R[t, 0], pose_p[t, 1], pose_R[t, 1]
+        if t.size == M:  # every row has two candidates: views, no gather
+            pa, Ra, pb, Rb = pose_p[:, 0], pose_R[:, 0], pose_p[:, 1], pose_R[:, 1]
+        else:
+            pa, Ra, pb, Rb = pose_p[t, 0], pose_R[t, 0], pose_p[t, 1], pose_R[t, 1]
         rad = np.minimum(S.MAX_MOVE, 0.5 * _distance(ell, pa, Ra, pb, Rb))
         sa = np.where(A["step"][t] > rad, A["rr"][t], A["chi2"][t])
         sb = np.where(B["step"][t] > rad, B["rr"][t], B["chi2"][t])
@@ -1022,7 +1062,7 @@ def solve_batch(
                 r = _select_b(C, geometry, lay, meas[live], cf, refine, max_iterations, tol, sub)
                 rows = idx[live[r["rows"]]]
                 out.position[rows] = r["p"]
-                out.quaternion[rows] = matrix_to_quat(r["R"])
+                out.quaternion[rows] = _quat_b(r["R"])
                 out.status[rows] = r["status"]
                 out.cost[rows] = r["cost"]
                 out.iterations[rows] = r["iterations"]
@@ -1032,7 +1072,7 @@ def solve_batch(
                 alt_ok = np.all(np.isfinite(r["alt_p"]), axis=1)
                 out.alt_position[rows[alt_ok]] = r["alt_p"][alt_ok]
                 if np.any(alt_ok):
-                    out.alt_quaternion[rows[alt_ok]] = matrix_to_quat(r["alt_R"][alt_ok])
+                    out.alt_quaternion[rows[alt_ok]] = _quat_b(r["alt_R"][alt_ok])
             if res_arr is not None and sub is not None:
                 res_arr[idx[live]] = sub
         out.condition[idx] = cond
