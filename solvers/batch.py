@@ -713,33 +713,41 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
         kappa = 5.0 * np.maximum(1.0, np.where(np.isfinite(cf.condition[rows[sel]]), cf.condition[rows[sel]], 1.0))
         sig_e = kappa / C.wE
         sig_l = 3.0 / C.wL + meas_t[:, :6].max(axis=1) * sig_e
-        lim = np.empty((m, n))
+        # component-major: rows = measurements, columns = the m candidates a, then the m candidates b
+        lim = np.empty((n, m))
         for k, nm in enumerate(lay.names):
             if nm[0] == "L":
-                lim[:, k] = S.GATE * sig_l * (C.wL if k < 6 else C.wP)
+                lim[k] = S.GATE * sig_l * (C.wL if k < 6 else C.wP)
             else:
-                lim[:, k] = S.GATE * sig_e * C.wE
-        used = cf.used[rows[sel]]
-        lim = np.where(used, np.inf, lim)
-        ra = _weighted_residuals(lay, meas_t, _predict(C, G, lay, pa, Ra, False)[0])
-        rb = _weighted_residuals(lay, meas_t, _predict(C, G, lay, pb, Rb, False)[0])
-        ga = np.any(np.abs(ra) > lim, axis=1)
-        gb = np.any(np.abs(rb) > lim, axis=1)
-        ra, rb = ra * ~used, rb * ~used  # a gated candidate is scored on the measurements the closed form did not use
-        rra, rrb = _dot(ra, ra), _dot(rb, rb)
+                lim[k] = S.GATE * sig_e * C.wE
+        usedT = cf.used[rows[sel]].T
+        lim[usedT] = np.inf
+        pT = np.concatenate([pa.T, pb.T], axis=1)
+        RT = np.concatenate([Ra.transpose(1, 2, 0), Rb.transpose(1, 2, 0)], axis=2)
+        measT = meas_t.T
+        rT = _weighted_residuals_T(lay, np.concatenate([measT, measT], axis=1), _predict_T(C, lay, pT, RT, False)[0])
+        gated = np.any(np.abs(rT) > np.concatenate([lim, lim], axis=1), axis=0)
+        ga, gb = gated[:m], gated[m:]
+        rT *= ~np.concatenate([usedT, usedT], axis=1)  # a gated candidate is scored on the measurements the closed form did not use
+        rr2 = np.einsum("nm,nm->m", rT, rT)
+        rra, rrb = rr2[:m], rr2[m:]
+        ra, rb = rT[:, :m].T, rT[:, m:].T
         if ensure_one:
             both = ga & gb
             ga = np.where(both, ~(rra <= rrb), ga)  # the best raw one (first on ties) is linearised
             gb = np.where(both, rra <= rrb, gb)
-        out = []
-        for g_, r_, rr_, p_, R_ in ((ga, ra, rra, pa, Ra), (gb, rb, rrb, pb, Rb)):
-            d = blank(m)
-            keep = np.nonzero(~g_)[0]
-            lin_into(d, keep, sel[keep], p_[keep], R_[keep])
+        da, db = blank(m), blank(m)
+        ka, kb = np.nonzero(~ga)[0], np.nonzero(~gb)[0]
+        if ka.size + kb.size:
+            # one linearisation pass over the kept candidates of both slots
+            lb = _LinB(C, G, lay, meas_t[np.concatenate([ka, kb])], np.concatenate([pa[ka], pb[kb]]), np.concatenate([Ra[ka], Rb[kb]]))
+            for d, k_, part in ((da, ka, slice(0, ka.size)), (db, kb, slice(ka.size, None))):
+                d["res"][k_], d["dx"][k_], d["ok"][k_] = lb.res[part], lb.dx[part], lb.ok[part]
+                d["rr"][k_], d["chi2"][k_], d["step"][k_] = lb.rr[part], lb.chi2_lin[part], lb.step[part]
+        for d, g_, r_, rr_ in ((da, ga, ra, rra), (db, gb, rb, rrb)):
             gi = np.nonzero(g_)[0]
             d["res"][gi], d["rr"][gi], d["chi2"][gi], d["g"][gi] = r_[gi], rr_[gi], rr_[gi], True
-            out.append(d)
-        return out[0], out[1]
+        return da, db
 
     def take(dst: dict[str, Any], src: dict[str, Any], at: np.ndarray, mask: np.ndarray | None = None) -> None:
         for key in dst:
