@@ -687,7 +687,7 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
     ell = C.ell
     dof = lay.n - 6
     T = K.chi2_threshold(dof)
-    meas_r = meas[rows]
+    meas_r = _rows(meas, rows)
     n = lay.n
     slots_p = cf.p[rows]
     slots_R = cf.R[rows]
@@ -709,7 +709,7 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
 
         A gated candidate is stored as its raw score: rr = chi2 = masked raw cost, step = inf, ok = False."""
         m = sel.size
-        meas_t = meas_r[sel]
+        meas_t = _rows(meas_r, sel)
         kappa = 5.0 * np.maximum(1.0, np.where(np.isfinite(cf.condition[rows[sel]]), cf.condition[rows[sel]], 1.0))
         sig_e = kappa / C.wE
         sig_l = 3.0 / C.wL + meas_t[:, :6].max(axis=1) * sig_e
@@ -1032,7 +1032,7 @@ def solve_batch(
             for r in idx:
                 out.messages[int(r)] = why
             continue
-        Lg, T1g, T2g, Pg = L[idx], T1[idx], T2[idx], P[idx]
+        Lg, T1g, T2g, Pg = _rows(L, idx), _rows(T1, idx), _rows(T2, idx), _rows(P, idx)
         fail = np.full(idx.size, OK, dtype=np.int8)
         msg = np.full(idx.size, "", dtype=object)
         cond = np.full(idx.size, np.nan)
@@ -1053,7 +1053,7 @@ def solve_batch(
         if meth == "lengths_only":
             _batch_newton(C, geometry, lay, meas, prior, idx, live, fail, msg, cond, out, tol=S.NEWTON_TOL)
         elif live.size:
-            a, b_, c_, d_ = Lg[live], T1g[live], T2g[live], Pg[live]
+            a, b_, c_, d_ = _rows(Lg, live), _rows(T1g, live), _rows(T2g, live), _rows(Pg, live)
             if meth == "four_angles":
                 cf = _cf_four(C, geometry, lay, a, b_, c_, legs0[0], legs0[1])  # type: ignore[index]
             elif meth == "six_angles":
@@ -1063,11 +1063,12 @@ def solve_batch(
             else:
                 cf = _cf_passive(C, geometry, lay, a, d_)
             fail[live] = cf.fail
-            msg[live] = np.where(cf.fail != OK, cf.message, msg[live])
+            cfail = np.nonzero(cf.fail != OK)[0]
+            msg[live[cfail]] = cf.message[cfail]
             cond[live] = cf.condition
             sub = np.full((live.size, lay.n), np.nan) if res_arr is not None else None
             if np.any(cf.fail == OK):
-                r = _select_b(C, geometry, lay, meas[live], cf, refine, max_iterations, tol, sub)
+                r = _select_b(C, geometry, lay, _rows(meas, live), cf, refine, max_iterations, tol, sub)
                 rows = idx[live[r["rows"]]]
                 out.position[rows] = r["p"]
                 out.quaternion[rows] = _quat_b(r["R"])
@@ -1091,6 +1092,13 @@ def solve_batch(
     if res_arr is not None:
         out.residuals = res_arr  # type: ignore[attr-defined]
     return out
+
+
+def _rows(A: Array, idx: np.ndarray) -> Array:
+    """A[idx] for sorted row indices; a view (no copy) when idx is one contiguous run."""
+    if idx.size and int(idx[-1]) - int(idx[0]) == idx.size - 1:
+        return A[int(idx[0]) : int(idx[-1]) + 1]
+    return A[idx]
 
 
 def _obs_from_row(L: Array, t1: Array, t2: Array, P: Array, npg: int) -> K.Obs:
