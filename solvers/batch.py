@@ -158,25 +158,37 @@ def _wrap(a: Array) -> Array:
 
 
 def _quat_b(R: Array) -> Array:
-    """:func:`rotation.matrix_to_quat` of R (M, 3, 3), fast for the common rows.
+    """:func:`rotation.matrix_to_quat` of R (M, 3, 3) on whole columns, no per-branch masks.
 
-    Rows whose trace is the largest diagonal term (every rotation under 90 deg)
-    take Shepperd's first branch, computed on whole columns without masks; the
-    others go through matrix_to_quat.  Same formulas, same normalisation.
+    Same Shepperd branch per row (trace, r00, r11, r22: the largest, first on
+    ties), same formulas, same normalisation and sign (w >= 0).  When every row
+    takes the trace branch (rotations under 90 deg: the chosen poses) the other
+    branches are not formed at all.
     """
     r00, r11, r22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
     tr = r00 + r11 + r22
     first = (tr >= r00) & (tr >= r11) & (tr >= r22)
-    s = np.sqrt(1.0 + np.where(first, tr, 0.0)) * 2
+    a = R[:, 2, 1] - R[:, 1, 2]
+    b = R[:, 0, 2] - R[:, 2, 0]
+    c = R[:, 1, 0] - R[:, 0, 1]
     out = np.empty((R.shape[0], 4))
-    out[:, 0] = 0.25 * s
-    out[:, 1] = (R[:, 2, 1] - R[:, 1, 2]) / s
-    out[:, 2] = (R[:, 0, 2] - R[:, 2, 0]) / s
-    out[:, 3] = (R[:, 1, 0] - R[:, 0, 1]) / s
-    out /= np.sqrt(out[:, 0] * out[:, 0] + out[:, 1] * out[:, 1] + out[:, 2] * out[:, 2] + out[:, 3] * out[:, 3])[:, None]
-    if not np.all(first):
-        rest = np.nonzero(~first)[0]
-        out[rest] = matrix_to_quat(R[rest])
+    if np.all(first):
+        s = np.sqrt(1.0 + tr) * 2
+        out[:, 0], out[:, 1], out[:, 2], out[:, 3] = 0.25 * s, a / s, b / s, c / s
+    else:
+        k = np.where(first, 0, np.where((r00 >= r11) & (r00 >= r22), 1, np.where(r11 >= r22, 2, 3)))
+        s = np.sqrt(1.0 + np.choose(k, [tr, r00 - r11 - r22, r11 - r00 - r22, r22 - r00 - r11])) * 2
+        d = R[:, 0, 1] + R[:, 1, 0]
+        e = R[:, 0, 2] + R[:, 2, 0]
+        f = R[:, 1, 2] + R[:, 2, 1]
+        q4 = 0.25 * s
+        a, b, c, d, e, f = a / s, b / s, c / s, d / s, e / s, f / s
+        out[:, 0] = np.choose(k, [q4, a, b, c])
+        out[:, 1] = np.choose(k, [a, q4, d, e])
+        out[:, 2] = np.choose(k, [b, d, q4, f])
+        out[:, 3] = np.choose(k, [c, e, f, q4])
+    n = np.sqrt(out[:, 0] * out[:, 0] + out[:, 1] * out[:, 1] + out[:, 2] * out[:, 2] + out[:, 3] * out[:, 3])
+    out /= np.where(out[:, 0] < 0.0, -n, n)[:, None]
     return out
 
 

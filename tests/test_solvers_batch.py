@@ -110,3 +110,17 @@ def test_batch_mixed_sensor_patterns(general: Geometry) -> None:
     assert list(np.unique(b.method[:20])) == [2] and list(np.unique(b.method[20:40])) == [1] and list(np.unique(b.method[40:])) == [3]
     assert np.all(b.status == 0)
     assert np.abs(b.position - pos).max() < 1e-9
+
+
+def test_batch_quaternion_matches_matrix_to_quat_on_every_branch() -> None:
+    """The batch's column-wise Shepperd conversion picks the same branch and value as rotation.matrix_to_quat."""
+    from hexapose.solvers.batch import _quat_b
+
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(4000, 4))
+    R = quat_to_matrix(q / np.linalg.norm(q, axis=1)[:, None])  # every angle up to 180 deg: all four branches
+    R = np.concatenate([R, np.array([np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])])])
+    assert np.abs(_quat_b(R) - matrix_to_quat(R)).max() < 1e-15
+    small = R[np.trace(R, axis1=1, axis2=2) > 1.5]  # the trace-only fast path
+    assert small.shape[0] > 100
+    assert np.abs(_quat_b(small) - matrix_to_quat(small)).max() < 1e-15
