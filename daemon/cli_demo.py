@@ -293,7 +293,8 @@ def run_demo(
         "rate_hz": rate,
         "duration_s": wall,
         "ticks": d["ticks"],
-        "rate_achieved_hz": daemon.state.diag.ticks / daemon.loop_wall if daemon.loop_wall else 0.0,
+        "rate_achieved_hz": (daemon.state.diag.ticks - daemon.extra_ticks) / daemon.loop_wall if daemon.loop_wall else 0.0,
+        "extra_ticks": daemon.extra_ticks,
         "deadline_misses": d["deadline_misses"],
         "skipped_slots": d["skipped_slots"],
         "status_counts": d["status_counts"],
@@ -331,7 +332,7 @@ def format_summary(s: dict[str, Any]) -> str:
     lines = [
         f"hexapose demo: {s['duration_s']:.1f} s on {s['transport']}, geometry {s['geometry']}, method {s['method']}",
         f"  loop        {s['ticks']} ticks, {s['rate_achieved_hz']:.1f} Hz achieved (target {s['rate_hz']:g}), "
-        f"{s['deadline_misses']} deadline misses, {s['skipped_slots']} skipped slots",
+        f"{s['deadline_misses']} deadline misses, {s['skipped_slots']} skipped slots, {s['extra_ticks']} extra (late sensor sets)",
         f"  statuses    " + ", ".join(f"{k} {v}" for k, v in sorted(s["status_counts"].items())),
         f"  latency     p50 {f(lat['p50'])} ms, p99 {f(lat['p99'])} ms, max {f(lat['max'])} ms "
         "(newest input frame received -> pose frames sent)",

@@ -8,7 +8,9 @@ assembling them as they arrive) and runs exactly one tick:
 - trigger "data" (default): as soon as a newer coherent sample set is
   complete, else at 60 % of the slot (so that the tick still ends in its slot).
   A set completing after the previous slot's tick may be solved up to T/2
-  before its slot starts; two ticks are always at least T/2 apart.
+  before its slot starts; two ticks are always at least T/4 apart.  A tick
+  serves the slot its data arrived in (by the frames' bus timestamps), so a
+  set read late is a miss of that slot's deadline.
   The slot phase is locked to the sensors (sets complete ~1/4 into a slot,
   corrected by at most 5 % of T per tick), so each set is solved right away;
 - trigger "deadline": at the start of the slot.
@@ -55,7 +57,7 @@ DATA_CUTOFF = 0.6
 """trigger "data": a slot without a new coherent set ticks at this fraction of T (stale check)."""
 EARLY = 0.5
 """trigger "data": a slot's tick may run this fraction of T before the slot starts (a set that came late in the previous slot)."""
-MIN_GAP = 0.5
+MIN_GAP = 0.25
 """trigger "data": fraction of T that at least separates two ticks."""
 PHASE_TARGET = 0.25
 """trigger "data": where in its slot (fraction of T) a sample set should complete."""
@@ -128,6 +130,9 @@ class Daemon:
         self.last_bus_error: str | None = None
         self.bus_error_log: deque[tuple[float, str]] = deque(maxlen=8)
         self.recent_misses: deque[dict[str, float]] = deque(maxlen=16)
+        self.phase_shift = 0.0  # s, sum of the phase-lock corrections of the slot grid
+        self.extra_ticks = 0  # new sets that came after their slot's stale check: a second tick of that slot
+        self._wall_offset = time.time() - time.monotonic()  # bus timestamps (wall clock) -> monotonic
         self._backoff = config.bus.reopen_min_s
         self._next_open = 0.0
         self._ifindex: int | None = None
@@ -365,6 +370,7 @@ class Daemon:
             now = mono()
             if stop_on_fresh and self._fresh:
                 if now >= not_before:
+                    self._drain()
                     return
                 rem = not_before - now
             else:
@@ -387,6 +393,24 @@ class Daemon:
                 self._bus_failed(exc, mono())
                 continue
             if msg is not None and self._on_message(msg, mono()):
+                self._fresh = True
+
+    def _drain(self, limit: int = 1000) -> None:
+        """Read what is already queued (no waiting), so that a tick solves the newest set,
+        not the first of a backlog (a late loop would otherwise fall further behind)."""
+        bus = self.bus
+        mono = time.monotonic
+        for _ in range(limit):
+            if bus is None or self.bus is None:
+                return
+            try:
+                msg = bus.recv(timeout=0.0)
+            except (can.CanError, OSError, ValueError) as exc:
+                self._bus_failed(exc, mono())
+                return
+            if msg is None:
+                return
+            if self._on_message(msg, mono()):
                 self._fresh = True
 
     def _send(self, msgs: tuple[Any, ...]) -> float:
@@ -489,6 +513,10 @@ class Daemon:
         t0 = mono()
         t_stop = t0 + duration if duration is not None else math.inf
         k = 0
+        last_served = -1  # the last slot a tick served
+        last_fresh = -1  # the last slot a tick with a new set served
+        last_fresh_time = -math.inf
+        last_stale = -1  # the last slot served by a tick without a new set (stale check)
         # Everything built so far (modules, DBC, geometry, codec tables) lives as long as the
         # daemon: move it out of the collector's sight, so that a full collection during the
         # loop only scans what the loop itself keeps (a 10-20 ms pause otherwise).
@@ -500,16 +528,17 @@ class Daemon:
         self.ready.set()
         log.info("running: %s", self.config.summary())
         while not self._stop:
+            # the next slot to serve; behind schedule, the slot "now" is in (skip, no burst)
+            k = max(last_served + 1, int((mono() - t0) // T))
             slot_start = t0 + k * T
-            slot_end = slot_start + T
             if slot_start >= t_stop:
                 self.request_stop("duration")
                 break
             if data_trigger:
-                # a set completing late in the previous slot (after that slot's tick) is
-                # solved at once, up to half a period early, but never closer than half a
-                # period to the previous tick (one tick per slot, no catch-up bursts)
-                not_before = max(slot_start - EARLY * T, self._last_tick_start + MIN_GAP * T) if k else slot_start
+                # a set that completed after the previous slot's tick is solved at once, up to
+                # half a period before this slot starts, a quarter period after the previous
+                # new set's tick at the earliest (no catch-up bursts)
+                not_before = max(slot_start - EARLY * T, last_fresh_time + MIN_GAP * T) if last_served >= 0 else slot_start
                 self._receive(slot_start + DATA_CUTOFF * T, stop_on_fresh=True, not_before=not_before)
             else:
                 self._receive(slot_start, stop_on_fresh=False)
@@ -525,16 +554,28 @@ class Daemon:
             if self._last_tick_start == self._last_tick_start:  # not NaN
                 d.jitter.push(abs(now - self._last_tick_start - T))
             self._last_tick_start = now
-            if data_trigger and out.fresh:
-                # Phase lock: keep the sensor sets completing ~1/4 into the slot, so that
-                # one set falls in each slot and its tick runs right away.  Bounded
-                # correction (<= 5 % of T per tick): the deadlines stay absolute.
-                latest = state.assembler.latest
-                if latest is not None:
-                    phase = (latest.completed - slot_start) / T
-                    d.phase.push(phase)
-                    err = phase - PHASE_TARGET
-                    t0 += PHASE_GAIN * max(-0.5, min(0.5, err)) * T
+            # The slot this tick serves: the one its data arrived in (a set the loop read late
+            # is late for that slot's deadline; a set arriving after its slot's stale check
+            # still serves that slot), never one a new set served before, never a future one.
+            j = k
+            grid = t0
+            latest = state.assembler.latest
+            if data_trigger and out.fresh and latest is not None:
+                # arrival = the newest frame's bus timestamp (the kernel's receive time on
+                # SocketCAN) on the monotonic clock, not when the loop read it
+                rx = latest.newest_rx - self._wall_offset
+                arrival = rx if (latest.newest_rx > 0 and abs(rx - latest.completed) < 1.0) else latest.completed
+                j = min(k, max(last_fresh + 1, int((arrival - t0) // T)))
+                last_fresh, last_fresh_time = j, now
+                # Phase lock: sets arrive ~1/4 into the slot they serve, so each is solved
+                # right away.  Bounded correction (<= 5 % of T): deadlines stay absolute.  A
+                # set that had to serve the next slot (its own was taken) reads as early and
+                # slides the grid back over a few ticks.
+                phase = (arrival - (t0 + j * T)) / T
+                d.phase.push(phase)
+                shift = PHASE_GAIN * max(-0.5, min(0.5, phase - PHASE_TARGET)) * T
+                t0 += shift
+                self.phase_shift += shift
             self._record(out, t_send)
             if self.on_tick is not None:
                 self.on_tick(out, t_send)
@@ -545,27 +586,31 @@ class Daemon:
                     log.info("SIGHUP: recording rotated")
             end = mono()
             d.tick_cpu.push(time.thread_time() - c0)
-            if end > slot_end:
+            slot_end = grid + (j + 1) * T
+            # a new set that came after its slot's stale check (the sensors were late) is an
+            # extra tick of that slot: its deadline was met by the stale check
+            extra = out.fresh and j == last_stale
+            if extra:
+                self.extra_ticks += 1
+            if not out.fresh:
+                last_stale = j
+            d.skipped_slots += max(0, j - last_served - 1)
+            last_served = max(last_served, j)
+            if end > slot_end and not extra:
                 d.deadline_misses += 1
                 self.recent_misses.append(
                     {
                         "time": time.time(),
                         "late_ms": (end - slot_end) * 1e3,
-                        "tick_start_phase": (now - slot_start) / T,
+                        "tick_start_phase": (now - (grid + j * T)) / T,
                         "tick_wall_ms": (end - now) * 1e3,
                         "tick_cpu_ms": (time.thread_time() - c0) * 1e3,
                     }
                 )
-                k_next = int((end - t0) // T)
-                d.skipped_slots += max(0, k_next - k - 1)
-                k = max(k + 1, k_next)
             else:
                 self.notifier.watchdog(end)
-                k += 1
             if end >= self._next_status_notify and (slot_end - end >= min(5e-4, 0.4 * T) or end - self._next_status_notify > 1.0):
                 self._periodic(end)  # once a second, in a tick that left slack (postponed at most 1 s)
-            # The next slot's receive starts now: frames completing a set before that slot
-            # begins count for it (one tick per slot).
         self.loop_cpu = time.thread_time() - cpu0
         self.loop_wall = time.perf_counter() - wall0
         self._slot = k
@@ -604,6 +649,7 @@ class Daemon:
     def _periodic(self, now: float) -> None:
         """Once a second: systemd STATUS= (when it changed) and a diagnostics record."""
         self._next_status_notify = now + 1.0
+        self._wall_offset = time.time() - time.monotonic()  # follows NTP slewing / steps
         line = self.one_line()
         if line != self._last_status_line:
             self.notifier.status(line)
@@ -662,12 +708,13 @@ class Daemon:
             "no_data_ticks": d.no_data_ticks,
             "deadline_misses": d.deadline_misses,
             "skipped_slots": d.skipped_slots,
+            "extra_ticks": self.extra_ticks,
             "recent_misses": list(self.recent_misses),
             "status_counts": dict(d.status_counts),
             "measurement_errors": d.measurement_errors,
             "solver_errors": d.solver_errors,
             "rate_hz": self.config.loop.rate_hz,
-            "rate_achieved_hz": d.ticks / uptime if uptime > 0 else 0.0,
+            "rate_achieved_hz": (d.ticks - self.extra_ticks) / uptime if uptime > 0 else 0.0,
             "frames": {
                 "received": self.frames_received,
                 "sent": self.frames_sent,
@@ -693,6 +740,7 @@ class Daemon:
             "solve_time_ms": d.solve_time.summary(1e3),
             "jitter_ms": d.jitter.summary(1e3),
             "set_phase": d.phase.summary(1.0),
+            "phase_shift_ms": self.phase_shift * 1e3,
             "tick_cpu_ms": d.tick_cpu.summary(1e3),
             "watchdog": {"interval_s": self.notifier.watchdog_interval, "sent": self.notifier.sent, "failures": self.notifier.failures},
         }
