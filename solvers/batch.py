@@ -224,7 +224,7 @@ def _measured(lay: _Layout, L: Array, P: Array, t1: Array, t2: Array) -> Array:
     return np.concatenate(cols, axis=1)
 
 
-def _predict_T(C: K.Consts, lay: _Layout, pT: Array, RT: Array, jac: bool) -> tuple[Array, Array | None]:
+def _predict_T(C: K.Consts, lay: _Layout, pT: Array, RT: Array, jac: bool, only: Array | None = None) -> tuple[Array, Array | None]:
     """Component-major prediction: pT (3, M), RT (3, 3, M) -> pred (n, M) and J (6, n, M).
 
     J is parameter-major (J[a] is the contiguous (n, M) column a of every
@@ -232,16 +232,29 @@ def _predict_T(C: K.Consts, lay: _Layout, pT: Array, RT: Array, jac: bool) -> tu
 
     Every operation is on a contiguous (M,) array with Python-float
     coefficients: much faster than einsum over small trailing axes.
+
+    only (n,) bool, without jac: predict just those measurements; the other
+    rows of pred are left untouched (the caller fills them).
     """
     M = pT.shape[1]
     n = lay.n
     pred = np.empty((n, M))
+    if only is not None:
+        need = [bool(x) for x in only]
+        need_leg = need[: 6 + lay.npass]  # pts rows: the six legs, then the passive legs
+        for c, (i, _k) in enumerate(lay.enc_cols):
+            need_leg[i] = need_leg[i] or need[6 + lay.npass + c]  # an encoder needs its leg's vector
+    else:
+        need = need_leg = [True] * n
     J = np.empty((6, n, M)) if jac else None
     px, py, pz = pT[0], pT[1], pT[2]
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = RT[0, 0], RT[0, 1], RT[0, 2], RT[1, 0], RT[1, 1], RT[1, 2], RT[2, 0], RT[2, 1], RT[2, 2]
     legs = []
     pts = [(C.a[i], C.b[i]) for i in range(6)] + [(C.ap[k], C.bp[k]) for k in range(lay.npass)]
     for row, ((ax, ay, az), (bx, by, bz)) in enumerate(pts):
+        if not need_leg[row]:
+            legs.append(None)
+            continue
         qx = r00 * bx + r01 * by + r02 * bz
         qy = r10 * bx + r11 * by + r12 * bz
         qz = r20 * bx + r21 * by + r22 * bz
@@ -261,7 +274,10 @@ def _predict_T(C: K.Consts, lay: _Layout, pT: Array, RT: Array, jac: bool) -> tu
             J[5, row] = qx * ny - qy * nx  # type: ignore[index]
     row = 6 + lay.npass
     for i, kind in lay.enc_cols:
-        dx, dy, dz, qx, qy, qz, rho = legs[i]
+        if not need[row]:
+            row += 1
+            continue
+        dx, dy, dz, qx, qy, qz, rho = legs[i]  # type: ignore[misc]
         u, v, w = C.u[i], C.v[i], C.w[i]
         X = dx * w[0] + dy * w[1] + dz * w[2]
         Y = -(dx * v[0] + dy * v[1] + dz * v[2])
@@ -737,7 +753,12 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
         pT = np.concatenate([pa.T, pb.T], axis=1)
         RT = np.concatenate([Ra.transpose(1, 2, 0), Rb.transpose(1, 2, 0)], axis=2)
         measT = meas_t.T
-        rT = _weighted_residuals_T(lay, np.concatenate([measT, measT], axis=1), _predict_T(C, lay, pT, RT, False)[0])
+        # only the measurements some row did not use enter the gate and the raw score (as solving._gated)
+        only = ~np.all(usedT, axis=1)
+        meas2 = np.concatenate([measT, measT], axis=1)
+        predT = _predict_T(C, lay, pT, RT, False, only=only)[0]
+        predT[~only] = meas2[~only]  # residual exactly 0: masked anyway
+        rT = _weighted_residuals_T(lay, meas2, predT)
         gated = np.any(np.abs(rT) > np.concatenate([lim, lim], axis=1), axis=0)
         ga, gb = gated[:m], gated[m:]
         rT *= ~np.concatenate([usedT, usedT], axis=1)  # a gated candidate is scored on the measurements the closed form did not use
