@@ -711,14 +711,14 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
     """Vectorised :func:`solving.select` for the rows of cf without a failure."""
     rows = np.nonzero(cf.fail == OK)[0]
     M = rows.size
-    nvalid = cf.valid[rows].sum(axis=1)
+    nvalid = _rows(cf.valid, rows).sum(axis=1)
     ell = C.ell
     dof = lay.n - 6
     T = K.chi2_threshold(dof)
     meas_r = _rows(meas, rows)
     n = lay.n
-    slots_p = cf.p[rows]
-    slots_R = cf.R[rows]
+    slots_p = _rows(cf.p, rows)
+    slots_R = _rows(cf.R, rows)
 
     def blank(m: int) -> dict[str, Any]:
         return {"res": np.zeros((m, n)), "dx": np.zeros((m, 6)), "ok": np.zeros(m, dtype=bool), "rr": np.full(m, np.inf),
@@ -738,9 +738,11 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
         A gated candidate is stored as its raw score: rr = chi2 = masked raw cost, step = inf, ok = False."""
         m = sel.size
         meas_t = _rows(meas_r, sel)
-        kappa = 5.0 * np.maximum(1.0, np.where(np.isfinite(cf.condition[rows[sel]]), cf.condition[rows[sel]], 1.0))
+        rsel = _rows(rows, sel)
+        cnd = _rows(cf.condition, rsel)
+        kappa = 5.0 * np.maximum(1.0, np.where(np.isfinite(cnd), cnd, 1.0))
         sig_e = kappa / C.wE
-        sig_l = 3.0 / C.wL + meas_t[:, :6].max(axis=1) * sig_e
+        sig_l = 3.0 / C.wL + _colreduce(np.maximum, meas_t, 6) * sig_e
         # component-major: rows = measurements, columns = the m candidates a, then the m candidates b
         lim = np.empty((n, m))
         for k, nm in enumerate(lay.names):
@@ -748,7 +750,7 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
                 lim[k] = S.GATE * sig_l * (C.wL if k < 6 else C.wP)
             else:
                 lim[k] = S.GATE * sig_e * C.wE
-        usedT = cf.used[rows[sel]].T
+        usedT = _rows(cf.used, rsel).T
         lim[usedT] = np.inf
         pT = np.concatenate([pa.T, pb.T], axis=1)
         RT = np.concatenate([Ra.transpose(1, 2, 0), Rb.transpose(1, 2, 0)], axis=2)
@@ -790,8 +792,11 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
     t = np.nonzero(two)[0]
     u = np.nonzero(~two)[0]
     slot_data = [blank(M), blank(M)]
-    pose_p = np.full((M, 2, 3), np.nan)
-    pose_R = np.full((M, 2, 3, 3), np.nan)
+    if cf.roots_p is not None:
+        pose_p = np.full((M, 2, 3), np.nan)
+        pose_R = np.full((M, 2, 3, 3), np.nan)
+    else:
+        pose_p, pose_R = slots_p, slots_R  # read only below
     if cf.roots_p is not None:
         # three_angles: per B_j point keep the rotation root with the better weighted score (solving._pick_root)
         rp, rR = cf.roots_p[rows], cf.roots_R[rows]
@@ -821,7 +826,6 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
                 lin_into(slot_data[s], at, at, pose_p[at, s], pose_R[at, s])
                 slot_data[s]["g"][at] = False
     else:
-        pose_p[:, :], pose_R[:, :] = slots_p, slots_R
         if t.size:
             if t.size == M:
                 slot_data = list(pair_eval(t, slots_p[:, 0], slots_R[:, 0], slots_p[:, 1], slots_R[:, 1]))
@@ -867,7 +871,8 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
         p, R = bp.copy(), bR.copy()
         its = np.zeros(M, dtype=np.int64)
         kept = np.ones(M, dtype=bool)
-        rho_min = np.maximum(1e-3, meas_r[:, :6].min(axis=1))
+        rho_min = np.maximum(1e-3, _colreduce(np.minimum, meas_r, 6))
+        acc = np.zeros(M)  # sum of step norms: an upper bound of the distance moved (as solving._refine)
         active = has_dx.copy()
         dx = b_dx.copy()
         skipped = ~has_dx
@@ -875,17 +880,24 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
             a = np.nonzero(active)[0]
             if a.size == 0:
                 break
-            pn = p[a] + dx[a, :3]
-            Rn = _rotate_left(dx[a, 3:], R[a])
+            dxa = _rows(dx, a)
+            pn = _rows(p, a) + dxa[:, :3]
+            Rn = _rotate_left(dxa[:, 3:], _rows(R, a))
             its[a] += 1
-            s = _step_norm(ell, dx[a])
-            dist = _distance(ell, bp[a], bR[a], pn, Rn)
-            left = ~np.isfinite(s) | (dist > radius[a])
+            s = _step_norm(ell, dxa)
+            acc[a] += s
+            rad_a = _rows(radius, a)
+            # the distance moved is at most acc: only rows past their radius on that bound need it
+            far = np.nonzero(_rows(acc, a) > rad_a)[0]
+            left = ~np.isfinite(s)
+            if far.size:
+                af = a[far]
+                left[far] |= _distance(ell, bp[af], bR[af], pn[far], Rn[far]) > rad_a[far]
             p[a], R[a] = pn, Rn
             la_ = a[left]
             kept[la_] = False
             p[la_], R[la_] = bp[la_], bR[la_]
-            stop = left | (s < tol) | (s * s / rho_min[a] < tol)
+            stop = left | (s < tol) | (s * s / _rows(rho_min, a) < tol)
             active[a[stop]] = False
             cont = a[~stop]
             if cont.size and _ < max_iter - 1:
@@ -1124,6 +1136,14 @@ def solve_batch(
             out.messages[int(idx[r])] = str(msg[r])
     if res_arr is not None:
         out.residuals = res_arr  # type: ignore[attr-defined]
+    return out
+
+
+def _colreduce(op: Any, A: Array, k: int) -> Array:
+    """op.reduce over the first k columns of A (M, n) as k - 1 whole-column ops (a row-wise reduce of short rows is slow)."""
+    out = op(A[:, 0], A[:, 1])
+    for c in range(2, k):
+        op(out, A[:, c], out=out)
     return out
 
 
