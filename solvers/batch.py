@@ -102,11 +102,17 @@ def _perp_frame(e: Array) -> tuple[Array, Array]:
 
 
 def _leg_point(C: K.Consts, i: int, rho: Array, t1: Array, t2: Array) -> Array:
-    u, v, w, a = (np.array(x) for x in (C.u[i], C.v[i], C.w[i], C.a[i]))
+    """B_i = a_i + rho n(t1, t2) (M, 3), column by column in kernel.leg_point's order of operations."""
+    (ux, uy, uz), (vx, vy, vz), (wx, wy, wz), (ax, ay, az) = C.u[i], C.v[i], C.w[i], C.a[i]
     s2, c2 = np.sin(t2), np.cos(t2)
     s1, c1 = np.sin(t1), np.cos(t1)
-    n = s2[:, None] * u + c2[:, None] * (c1[:, None] * w - s1[:, None] * v)
-    return a + rho[:, None] * n
+    k = rho * c2
+    m = rho * s2
+    out = np.empty((rho.shape[0], 3))
+    out[:, 0] = ax + m * ux + k * (c1 * wx - s1 * vx)
+    out[:, 1] = ay + m * uy + k * (c1 * wy - s1 * vy)
+    out[:, 2] = az + m * uz + k * (c1 * wz - s1 * vz)
+    return out
 
 
 def _rotate_left(d: Array, R: Array) -> Array:
@@ -1123,9 +1129,13 @@ def solve_batch(
                 out.refined[rows] = r["refined"]
                 out.worst[rows] = r["worst"]
                 out.n_candidates[rows] = r["n_candidates"]
-                alt_ok = np.all(np.isfinite(r["alt_p"]), axis=1)
-                out.alt_position[rows[alt_ok]] = r["alt_p"][alt_ok]
-                if np.any(alt_ok):
+                ap = r["alt_p"]
+                alt_ok = np.isfinite(ap[:, 0]) & np.isfinite(ap[:, 1]) & np.isfinite(ap[:, 2])
+                if np.all(alt_ok):
+                    out.alt_position[rows] = r["alt_p"]
+                    out.alt_quaternion[rows] = _quat_b(r["alt_R"])
+                elif np.any(alt_ok):
+                    out.alt_position[rows[alt_ok]] = r["alt_p"][alt_ok]
                     out.alt_quaternion[rows[alt_ok]] = _quat_b(r["alt_R"][alt_ok])
             if res_arr is not None and sub is not None:
                 res_arr[idx[live]] = sub
