@@ -452,33 +452,48 @@ def _roots_b(C: K.Consts, pc: Mth.PairConsts, L: Array, Bi: Array, Bj: Array):  
     e = e / np.where(bad, 1.0, Dm)[:, None]
     g, h = _perp_frame(e)
     Mid = (Bi + Bj) / 2
-    qual = np.full((M, len(pc.others)), -np.inf)
-    bases = np.zeros((M, len(pc.others)))
-    ratios = np.zeros((M, len(pc.others)))
+    no = len(pc.others)
+    # other legs' quality per row, leg-major (no, M): every op on contiguous columns
+    qual = np.full((no, M), -np.inf)
+    Gs = np.zeros((no, M))
+    Hs = np.zeros((no, M))
+    ratios = np.zeros((no, M))
+    chis = np.zeros(no)
+    skipped = np.zeros(no, dtype=bool)
     worst_ratio = np.zeros(M)
     worst_leg = np.full(M, -1)
     ks = []
+    ex, ey, ez = e[:, 0].copy(), e[:, 1].copy(), e[:, 2].copy()
+    gx, gy, gz = g[:, 0].copy(), g[:, 1].copy(), g[:, 2].copy()
+    hx, hy, hz = h[:, 0].copy(), h[:, 1].copy(), h[:, 2].copy()
+    mx, my, mz = Mid[:, 0].copy(), Mid[:, 1].copy(), Mid[:, 2].copy()
     for col, (k, al, be, ga, d2, chi) in enumerate(pc.others):
         ks.append(k)
+        chis[col] = chi
         if d2 < 1e-12:
+            skipped[col] = True
             continue
-        c0 = Mid + al * e - np.array(C.a[k])
-        G_ = _dot(c0, g)
-        H_ = _dot(c0, h)
+        akx, aky, akz = C.a[k]
+        cx = mx + al * ex - akx
+        cy = my + al * ey - aky
+        cz = mz + al * ez - akz
+        G_ = cx * gx + cy * gy + cz * gz
+        H_ = cx * hx + cy * hy + cz * hz
         A = 2.0 * np.sqrt((G_ * G_ + H_ * H_) * d2)
         rho = L[:, k]
-        c = rho * rho - _dot(c0, c0) - d2
+        c = rho * rho - (cx * cx + cy * cy + cz * cz) - d2
         okA = A > 0.0
         ratio = c / np.where(okA, A, 1.0)
-        upd = okA & (np.abs(ratio) > worst_ratio)
-        worst_ratio = np.where(upd, np.abs(ratio), worst_ratio)
+        ar = np.abs(ratio)
+        upd = okA & (ar > worst_ratio)
+        worst_ratio = np.where(upd, ar, worst_ratio)
         worst_leg = np.where(upd, k, worst_leg)
-        valid = okA & (np.abs(ratio) <= 1.0)
-        qual[:, col] = np.where(valid, (1.0 - ratio * ratio) * A * A / (rho * rho), -np.inf)
-        bases[:, col] = np.arctan2(H_, G_) - chi
-        ratios[:, col] = ratio
-    best = np.argmax(qual, axis=1)
-    anyv = np.isfinite(qual[np.arange(M), best])
+        valid = okA & (ar <= 1.0)
+        qual[col] = np.where(valid, (1.0 - ratio * ratio) * A * A / (rho * rho), -np.inf)
+        Gs[col], Hs[col], ratios[col] = G_, H_, ratio
+    best = np.argmax(qual, axis=0)
+    ar_ = np.arange(M)
+    anyv = np.isfinite(qual[best, ar_])
     nosol = ~anyv & (worst_ratio > 1.0 + Mth.ROOT_SLACK) & (fail == OK)
     for r in np.nonzero(nosol)[0]:
         msg[r] = f"no rotation about B_iB_j fits: leg {worst_leg[r] + 1} length cannot be reached (|c|/sqrt(a^2+b^2) = {worst_ratio[r]:.6g})"
@@ -486,8 +501,9 @@ def _roots_b(C: K.Consts, pc: Mth.PairConsts, L: Array, Bi: Array, Bj: Array):  
     tang = ~anyv & ~nosol & (fail == OK)
     fail[tang] = DEGENERATE
     msg[tang] = "every other leg is tangent (double root): the rotation about B_iB_j is ill-conditioned"
-    ratio = ratios[np.arange(M), best]
-    base = bases[np.arange(M), best]
+    ratio = ratios[best, ar_]
+    # the angle base only for the chosen leg (one arctan2 instead of one per leg)
+    base = np.where(skipped[best], 0.0, np.arctan2(Hs[best, ar_], Gs[best, ar_]) - chis[best])
     s = np.sqrt(np.maximum(0.0, 1.0 - ratio * ratio))
     with np.errstate(divide="ignore"):
         cond = np.where(s > 0, 1.0 / np.where(s > 0, s, 1.0), np.inf)
