@@ -512,21 +512,30 @@ def _roots_b(C: K.Consts, pc: Mth.PairConsts, L: Array, Bi: Array, Bj: Array):  
         msg[r] = f"the two roots about B_iB_j coincide (condition {cond[r]:.3g})"
     fail[dg] = DEGENERATE
     half = np.arccos(np.clip(ratio, -1.0, 1.0))
-    F = np.stack([np.array(pc.f), np.array(pc.g), np.array(pc.h)], axis=0)  # rows f, g, h
-    m = np.array(pc.m)
-    ps, Rs = [], []
-    for sign in (1.0, -1.0):
+    # R = [e, E2, E3] [f; g; h] with E2 = cos(phi) g + sin(phi) h, E3 = cos(phi) h - sin(phi) g, per element:
+    # R_rc = e_r f_c + cos(phi) (g_r g_c + h_r h_c) + sin(phi) (h_r g_c - g_r h_c); p = Mid - R m.
+    (f0, f1, f2), (g0, g1, g2), (h0, h1, h2) = pc.f, pc.g, pc.h
+    fc, gc, hc = (f0, f1, f2), (g0, g1, g2), (h0, h1, h2)
+    m0, m1, m2 = pc.m
+    fm, gm, hm = f0 * m0 + f1 * m1 + f2 * m2, g0 * m0 + g1 * m1 + g2 * m2, h0 * m0 + h1 * m1 + h2 * m2
+    er, gr, hr = (ex, ey, ez), (gx, gy, gz), (hx, hy, hz)
+    cosT = [[gr[r] * gc[c] + hr[r] * hc[c] for c in range(3)] for r in range(3)]
+    sinT = [[hr[r] * gc[c] - gr[r] * hc[c] for c in range(3)] for r in range(3)]
+    P = np.empty((M, 2, 3))
+    RR = np.empty((M, 2, 3, 3))
+    mid = (mx, my, mz)
+    p0 = [mid[r] - fm * er[r] for r in range(3)]
+    pcos = [gm * gr[r] + hm * hr[r] for r in range(3)]
+    psin = [gm * hr[r] - hm * gr[r] for r in range(3)]
+    for slot, sign in enumerate((1.0, -1.0)):
         phi = base + sign * half
-        cp, sp = np.cos(phi)[:, None], np.sin(phi)[:, None]
-        E2 = cp * g + sp * h
-        E3 = -sp * g + cp * h
-        E = np.stack([e, E2, E3], axis=2)  # columns
-        R = E @ F
-        p = Mid - R @ m
-        ps.append(p)
-        Rs.append(R)
+        cp, sp = np.cos(phi), np.sin(phi)
+        for r in range(3):
+            for c in range(3):
+                RR[:, slot, r, c] = er[r] * fc[c] + cp * cosT[r][c] + sp * sinT[r][c]
+            P[:, slot, r] = p0[r] - cp * pcos[r] - sp * psin[r]
     k_arr = np.array(ks)[best]
-    return np.stack(ps, axis=1), np.stack(Rs, axis=1), k_arr, cond, fail, msg
+    return P, RR, k_arr, cond, fail, msg
 
 
 def _cf_four(C: K.Consts, G: Geometry, lay: _Layout, L: Array, t1: Array, t2: Array, i: int, j: int) -> _CF:
