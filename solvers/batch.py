@@ -86,21 +86,6 @@ def _unit(a: Array) -> Array:
     return a / np.sqrt(_dot(a, a))[..., None]
 
 
-def _perp_frame(e: Array) -> tuple[Array, Array]:
-    """Vectorised :func:`methods._perp_frame` (same axis choice rule)."""
-    ax = np.abs(e)
-    k = np.zeros_like(e)
-    c0 = (ax[..., 0] <= ax[..., 1]) & (ax[..., 0] <= ax[..., 2])
-    c1 = ~c0 & (ax[..., 1] <= ax[..., 2])
-    c2 = ~c0 & ~c1
-    k[..., 0] = c0
-    k[..., 1] = c1
-    k[..., 2] = c2
-    g = _unit(np.cross(k, e))
-    h = np.cross(e, g)
-    return g, h
-
-
 def _leg_point(C: K.Consts, i: int, rho: Array, t1: Array, t2: Array) -> Array:
     """B_i = a_i + rho n(t1, t2) (M, 3), column by column in kernel.leg_point's order of operations."""
     (ux, uy, uz), (vx, vy, vz), (wx, wy, wz), (ax, ay, az) = C.u[i], C.v[i], C.w[i], C.a[i]
@@ -444,14 +429,23 @@ def _roots_b(C: K.Consts, pc: Mth.PairConsts, L: Array, Bi: Array, Bj: Array):  
     M = Bi.shape[0]
     fail = np.full(M, OK, dtype=np.int8)
     msg = np.full(M, "", dtype=object)
-    e = Bj - Bi
-    Dm = np.sqrt(_dot(e, e))
+    # component columns: e = unit(B_j - B_i), (g, h) = _perp_frame(e), Mid = (B_i + B_j) / 2
+    ex, ey, ez = Bj[:, 0] - Bi[:, 0], Bj[:, 1] - Bi[:, 1], Bj[:, 2] - Bi[:, 2]
+    Dm = np.sqrt(ex * ex + ey * ey + ez * ez)
     bad = Dm < Mth.SHARED_JOINT_TOL
     fail[bad] = DEGENERATE
     msg[bad] = "B_i and B_j coincide: the rotation axis B_iB_j is undefined"
-    e = e / np.where(bad, 1.0, Dm)[:, None]
-    g, h = _perp_frame(e)
-    Mid = (Bi + Bj) / 2
+    dn = np.where(bad, 1.0, Dm)
+    ex, ey, ez = ex / dn, ey / dn, ez / dn
+    aX, aY, aZ = np.abs(ex), np.abs(ey), np.abs(ez)
+    c0_ = (aX <= aY) & (aX <= aZ)
+    c1_ = ~c0_ & (aY <= aZ)
+    kx, ky, kz = c0_.astype(float), c1_.astype(float), (~c0_ & ~c1_).astype(float)
+    gx, gy, gz = ky * ez - kz * ey, kz * ex - kx * ez, kx * ey - ky * ex  # k x e (as np.cross)
+    gn = np.sqrt(gx * gx + gy * gy + gz * gz)
+    gx, gy, gz = gx / gn, gy / gn, gz / gn
+    hx, hy, hz = ey * gz - ez * gy, ez * gx - ex * gz, ex * gy - ey * gx  # e x g
+    mx, my, mz = (Bi[:, 0] + Bj[:, 0]) / 2, (Bi[:, 1] + Bj[:, 1]) / 2, (Bi[:, 2] + Bj[:, 2]) / 2
     no = len(pc.others)
     # other legs' quality per row, leg-major (no, M): every op on contiguous columns
     qual = np.full((no, M), -np.inf)
@@ -463,10 +457,6 @@ def _roots_b(C: K.Consts, pc: Mth.PairConsts, L: Array, Bi: Array, Bj: Array):  
     worst_ratio = np.zeros(M)
     worst_leg = np.full(M, -1)
     ks = []
-    ex, ey, ez = e[:, 0].copy(), e[:, 1].copy(), e[:, 2].copy()
-    gx, gy, gz = g[:, 0].copy(), g[:, 1].copy(), g[:, 2].copy()
-    hx, hy, hz = h[:, 0].copy(), h[:, 1].copy(), h[:, 2].copy()
-    mx, my, mz = Mid[:, 0].copy(), Mid[:, 1].copy(), Mid[:, 2].copy()
     for col, (k, al, be, ga, d2, chi) in enumerate(pc.others):
         ks.append(k)
         chis[col] = chi
