@@ -858,6 +858,10 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
     A, B = slot_data
     ambiguous = np.zeros(M, dtype=bool)
     radius = np.full(M, S.MAX_MOVE)
+    # radius = min(MAX_MOVE, dist / 2) is only compared with step sizes; abs(dp) <= dist, so
+    # min(MAX_MOVE, abs(dp) / 2) is a lower bound, and the rotation part of dist is computed
+    # only for rows where a comparison is not already decided by that bound (rad_exact False)
+    rad_exact = np.ones(M, dtype=bool)
     pick = np.zeros(M, dtype=bool)  # best is slot 1
     alt_p = np.full((M, 3), np.nan)
     alt_R = np.full((M, 3, 3), np.nan)
@@ -866,12 +870,21 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
             pa, Ra, pb, Rb = pose_p[:, 0], pose_R[:, 0], pose_p[:, 1], pose_R[:, 1]
         else:
             pa, Ra, pb, Rb = pose_p[t, 0], pose_R[t, 0], pose_p[t, 1], pose_R[t, 1]
-        rad = np.minimum(S.MAX_MOVE, 0.5 * _distance(ell, pa, Ra, pb, Rb))
-        sa = np.where(A["step"][t] > rad, A["rr"][t], A["chi2"][t])
-        sb = np.where(B["step"][t] > rad, B["rr"][t], B["chi2"][t])
+        dpx, dpy, dpz = pa[:, 0] - pb[:, 0], pa[:, 1] - pb[:, 1], pa[:, 2] - pb[:, 2]
+        rad = np.minimum(S.MAX_MOVE, 0.5 * np.sqrt(dpx * dpx + dpy * dpy + dpz * dpz))
+        exact = ~(rad < S.MAX_MOVE)  # capped by the position alone (or NaN: stays NaN either way)
+        stA, stB = A["step"][t], B["step"][t]
+        need = ~exact & ((np.isfinite(stA) & (stA > rad)) | (np.isfinite(stB) & (stB > rad)))
+        if np.any(need):
+            ni = np.nonzero(need)[0]
+            rad[ni] = np.minimum(S.MAX_MOVE, 0.5 * _distance(ell, pa[ni], Ra[ni], pb[ni], Rb[ni]))
+            exact[ni] = True
+        sa = np.where(stA > rad, A["rr"][t], A["chi2"][t])
+        sb = np.where(stB > rad, B["rr"][t], B["chi2"][t])
         pick_b = sb < sa
         pick[t] = pick_b
         radius[t] = rad
+        rad_exact[t] = exact
         runner = np.where(pick_b, sa, sb)
         ambiguous[t] = (dof > 0) & (runner <= T)
         alt_p[t] = np.where(pick_b[:, None], pa, pb)
@@ -910,6 +923,13 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
             rad_a = _rows(radius, a)
             # the distance moved is at most acc: only rows past their radius on that bound need it
             far = np.nonzero(_rows(acc, a) > rad_a)[0]
+            lb = far[~rad_exact[a[far]]]
+            if lb.size:  # past the lower bound of the radius: the exact radius decides
+                al_ = a[lb]
+                radius[al_] = np.minimum(S.MAX_MOVE, 0.5 * _distance(ell, pose_p[al_, 0], pose_R[al_, 0], pose_p[al_, 1], pose_R[al_, 1]))
+                rad_exact[al_] = True
+                rad_a = _rows(radius, a)
+                far = np.nonzero(_rows(acc, a) > rad_a)[0]
             left = ~np.isfinite(s)
             if far.size:
                 af = a[far]
