@@ -25,27 +25,10 @@ from hexapose.solvers.errors import MeasurementError
 from hexapose.solvers.geometry import Geometry
 from hexapose.solvers.measurement import Measurement
 from hexapose.solvers.pose import Pose
-from hexapose.solvers.solution import Solution, Status
+from hexapose.solvers.solution import STATUS_CODES, Solution, Status
 
 from .config import DaemonConfig
 
-# Integer status codes shared with the DBC value tables and the logs (PLAN.md).
-STATUS_CODES: dict[str, int] = {
-    "unique": 0,
-    "ambiguous": 1,
-    "degenerate": 2,
-    "inconsistent": 3,
-    "no_solution": 4,
-    "stale": 5,
-    "no_data": 6,
-}
-METHOD_CODES: dict[str, int] = {
-    "six_angles": 1,
-    "four_angles": 2,
-    "three_angles": 3,
-    "passive_legs": 4,
-    "lengths_only": 5,
-}
 
 
 class FrameLike(Protocol):

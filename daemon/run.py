@@ -44,9 +44,10 @@ from typing import Any, Callable, Mapping
 import can
 
 from hexapose.solvers.errors import BusError, HexaposeError, RecordingError
+from hexapose.solvers.solution import METHOD_CODES, STATUS_CODES
 
 from .config import DaemonConfig
-from .loop import METHOD_CODES, STATUS_CODES, DaemonState, TickOutput, ingest, step
+from .loop import DaemonState, TickOutput, ingest, step
 from .notify import Notifier
 
 log = logging.getLogger("hexapose.daemon")

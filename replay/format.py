@@ -28,6 +28,8 @@ import json
 import math
 from typing import Any, Mapping
 
+from hexapose.solvers.solution import METHOD_CODES, STATUS_CODES  # one table for DBC, logs and daemon
+
 #: Topic names (fixed: tools and tests rely on them).
 TOPIC_RX = "/can/rx"
 TOPIC_TX = "/can/tx"
@@ -47,24 +49,6 @@ PROFILE = ""  # no ROS profile: plain JSON topics
 #: Frame ids of the transform (README conventions: base frame O, platform frame).
 PARENT_FRAME = "base"
 CHILD_FRAME = "platform"
-
-#: Integer codes shared with the DBC value tables (PLAN.md).
-STATUS_CODES: dict[str, int] = {
-    "unique": 0,
-    "ambiguous": 1,
-    "degenerate": 2,
-    "inconsistent": 3,
-    "no_solution": 4,
-    "stale": 5,
-    "no_data": 6,
-}
-METHOD_CODES: dict[str, int] = {
-    "six_angles": 1,
-    "four_angles": 2,
-    "three_angles": 3,
-    "passive_legs": 4,
-    "lengths_only": 5,
-}
 
 _TIME_SCHEMA: dict[str, Any] = {
     "type": "object",

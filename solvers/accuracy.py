@@ -40,10 +40,9 @@ from .measurement import Measurement
 from .noise import NoiseModel, apply_noise_batch
 from .pose import Pose
 from .rotation import Array, matrix_to_quat, quat_to_matrix, rotation_angle_between, rpy_to_matrix
-from .solution import Status
+from .solution import STATUS_CODES, Status
 
 METHODS: tuple[str, ...] = ("six_angles", "four_angles", "three_angles", "passive_legs", "lengths_only")
-STATUS_CODES = {"unique": 0, "ambiguous": 1, "degenerate": 2, "inconsistent": 3, "no_solution": 4}
 FIT_SIGMAS = 3.0
 """A runner-up whose margin is below this many sigma_B 'fits within the noise'."""
 

@@ -58,11 +58,10 @@ from . import methods as Mth
 from .geometry import Geometry
 from .measurement import Measurement
 from .pose import Pose
-from .solution import Solution, Status
+from .solution import METHOD_CODES, STATUS_CODES, Solution, Status
 
 METHODS = ("six_angles", "four_angles", "three_angles", "passive_legs", "lengths_only")
-METHOD_CODES = {"six_angles": 1, "four_angles": 2, "three_angles": 3, "passive_legs": 4, "lengths_only": 5}
-STATUS_CODES = {Status.UNIQUE: 0, Status.AMBIGUOUS: 1, Status.DEGENERATE: 2, Status.INCONSISTENT: 3, Status.NO_SOLUTION: 4}
+__all__ = ["METHODS", "METHOD_CODES", "STATUS_CODES", "solve"]
 
 MAX_MOVE = 0.02
 """Largest move (m, position plus ell x rotation) refinement may make from its closed-form candidate."""
