@@ -32,7 +32,7 @@ from .pose import Pose
 from .rotation import Array, matrix_to_quat, quat_to_matrix
 
 UNIQUE, AMBIGUOUS, DEGENERATE, INCONSISTENT, NO_SOLUTION = 0, 1, 2, 3, 4
-CHUNK = 8192
+CHUNK = 4096
 """Rows solved per vectorised pass: small enough that the temporaries stay in cache."""
 OK = -1
 
@@ -412,9 +412,10 @@ def _worst_b(lay: _Layout, res: Array, J: Array, L: Array, ok: Array) -> np.ndar
 class _CF:
     """Vectorised closed-form output for M rows with up to nc candidates each."""
 
-    def __init__(self, M: int, nc: int, n: int):
-        self.p = np.full((M, nc, 3), np.nan)
-        self.R = np.full((M, nc, 3, 3), np.nan)
+    def __init__(self, M: int, nc: int, n: int, poses: bool = True):
+        # poses=False: the caller sets p and R itself (no NaN fill of arrays about to be replaced)
+        self.p = np.full((M, nc, 3), np.nan) if poses else np.empty((0, nc, 3))
+        self.R = np.full((M, nc, 3, 3), np.nan) if poses else np.empty((0, nc, 3, 3))
         self.valid = np.zeros((M, nc), dtype=bool)
         self.used = np.zeros((M, n), dtype=bool)
         self.condition = np.full(M, np.nan)
@@ -530,12 +531,13 @@ def _roots_b(C: K.Consts, pc: Mth.PairConsts, L: Array, Bi: Array, Bj: Array):  
 
 def _cf_four(C: K.Consts, G: Geometry, lay: _Layout, L: Array, t1: Array, t2: Array, i: int, j: int) -> _CF:
     M = L.shape[0]
-    out = _CF(M, 2, lay.n)
+    out = _CF(M, 2, lay.n, poses=False)
     pc = Mth.pair_consts(C, i, j)
     if pc.shared:
         out.fail[:] = DEGENERATE
         out.condition[:] = np.inf
         out.message[:] = f"legs {i + 1} and {j + 1} share a platform joint: B{i + 1}B{j + 1} does not fix the rotation axis"
+        out.p, out.R = np.full((M, 2, 3), np.nan), np.full((M, 2, 3, 3), np.nan)
         return out
     Bi = _leg_point(C, i, L[:, i], t1[:, i], t2[:, i])
     Bj = _leg_point(C, j, L[:, j], t1[:, j], t2[:, j])
