@@ -16,7 +16,7 @@ from __future__ import annotations
 import collections
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence
 
 import numpy as np
@@ -449,26 +449,9 @@ def step(state: DaemonState, frames: Iterable[tuple[FrameLike, float]], now: flo
         solve_time=solve_time,
     )
     if state.encode is not None:
-        out = _with_messages(out, state.encode(state, out))
+        out = replace(out, messages=tuple(state.encode(state, out)))
     state.last = out
     return state, out
-
-
-def _with_messages(out: TickOutput, messages: list[Any]) -> TickOutput:
-    return TickOutput(
-        now=out.now,
-        status=out.status,
-        valid=out.valid,
-        continuity=out.continuity,
-        pose=out.pose,
-        solution=out.solution,
-        sample=out.sample,
-        fresh=out.fresh,
-        newest_rx=out.newest_rx,
-        age=out.age,
-        solve_time=out.solve_time,
-        messages=tuple(messages),
-    )
 
 
 def _solve(state: DaemonState, values: Mapping[str, float]) -> Solution | None:
