@@ -6,7 +6,7 @@ cantools, checks every rule hexapose relies on (below) and compiles each
 message into integer shift/mask/scale tables, so that decoding a frame is one
 ``int.from_bytes`` plus a few shifts (no cantools call per frame).
 
-API (contract of PLAN.md; the daemon, simulator and replay use it)::
+API (the daemon, simulator and replay use it)::
 
     codec = Codec.from_dbc(path=None, fd=False)   # default: the shipped DBC
     codec.input_ids          # frozenset[int]: identifiers of every input frame (kernel filters)

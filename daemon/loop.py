@@ -21,6 +21,7 @@ from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence
 
 import numpy as np
 
+from hexapose.solvers import solve
 from hexapose.solvers.errors import MeasurementError
 from hexapose.solvers.geometry import Geometry
 from hexapose.solvers.measurement import Measurement
@@ -288,9 +289,7 @@ SolveFn = Callable[..., Solution]
 
 
 def _default_solve() -> SolveFn:
-    from hexapose.solvers import solve  # the solvers helper's entry point
-
-    return solve  # type: ignore[no-any-return]
+    return solve
 
 
 @dataclass
@@ -333,7 +332,7 @@ class DaemonState:
         )
 
     def measurement(self, values: Mapping[str, float]) -> Measurement:
-        """The solver's Measurement from a coherent set's values (names as in PLAN.md)."""
+        """The solver's Measurement from a coherent set's values (names L1..L9, t1_i, t2_i as in the README)."""
         if self._names is None:
             geometry = self.config.geometry.geometry
             lengths = tuple(f"L{i}" for i in range(1, 7))

@@ -46,6 +46,7 @@ import can
 from hexapose.solvers.errors import BusError, HexaposeError, RecordingError
 from hexapose.solvers.solution import METHOD_CODES, STATUS_CODES
 
+from .bus import open_bus
 from .config import DaemonConfig
 from .loop import DaemonState, TickOutput, ingest, step
 from .notify import Notifier
@@ -159,10 +160,6 @@ class Daemon:
 
     def _default_bus_factory(self) -> can.BusABC:
         b = self.config.bus
-        try:
-            from .bus import open_bus
-        except ImportError:  # the bus helper's module not installed: python-can directly, same conventions
-            return can.Bus(**b.python_can_config(), can_filters=self.can_filters())
         return open_bus(
             interface=b.interface,
             channel=b.channel,
@@ -173,13 +170,8 @@ class Daemon:
         )
 
     def can_filters(self) -> list[dict[str, Any]]:
-        """Kernel receive filters: exactly the codec's input identifiers."""
-        ext = getattr(self.codec, "is_extended", None)
-        out = []
-        for i in sorted(self.codec.input_ids):
-            extended = bool(ext(i)) if callable(ext) else i > 0x7FF
-            out.append({"can_id": i, "can_mask": 0x1FFFFFFF if extended else 0x7FF, "extended": extended})
-        return out
+        """Kernel receive filters: exactly the codec's input identifiers (all standard 11-bit; the codec rejects extended ones)."""
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(self.codec.input_ids)]
 
     def _make_recorder(self) -> Any:
         r = self.config.recording

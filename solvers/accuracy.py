@@ -292,7 +292,7 @@ def solve_many(
     use_batch: bool = True,
 ) -> Results:
     """Solve every sample with `method` (the batch solver where it exists, else single calls)."""
-    from . import solve as _solve  # the solvers package API (contract in PLAN.md)
+    from . import solve as _solve  # the package's solve()
 
     n = readings["lengths"].shape[0]
     batch_fn = None
