@@ -58,3 +58,18 @@ def vcan_channel() -> str:
     if not up:
         pytest.skip(f"{name} is not up")
     return name
+
+
+@pytest.fixture
+def vbus():  # type: ignore[no-untyped-def]
+    """A pair of python-can virtual buses on a fresh channel: (tx, rx)."""
+    import uuid
+
+    import can
+
+    ch = f"hexapose-{uuid.uuid4().hex}"
+    tx = can.Bus(interface="virtual", channel=ch)
+    rx = can.Bus(interface="virtual", channel=ch)
+    yield tx, rx
+    tx.shutdown()
+    rx.shutdown()

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import uuid
 
 import can
 import cantools
@@ -29,16 +28,6 @@ ALL_MEAS = [f"L{k}" for k in range(1, 10)] + [f"t{j}_{i}" for i in range(1, 7) f
 def codec(request: pytest.FixtureRequest) -> Codec:
     return Codec.from_dbc(fd=request.param)
 
-
-@pytest.fixture
-def vbus():
-    """A pair of python-can virtual buses on a fresh channel: (tx, rx)."""
-    ch = f"hexapose-{uuid.uuid4().hex}"
-    tx = can.Bus(interface="virtual", channel=ch)
-    rx = can.Bus(interface="virtual", channel=ch)
-    yield tx, rx
-    tx.shutdown()
-    rx.shutdown()
 
 
 # ----------------------------------------------------------------------------- CRC

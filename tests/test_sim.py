@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import uuid
 
 import can
 import numpy as np
@@ -15,15 +14,6 @@ from hexapose.daemon.sim import CsvTrajectory, Faults, Simulator, Sinusoid, Smoo
 from hexapose.solvers import ConfigError, Geometry, Pose, inverse_kinematics
 from hexapose.solvers.noise import NoiseModel
 
-
-@pytest.fixture
-def channel():
-    ch = f"sim-{uuid.uuid4().hex}"
-    tx = can.Bus(interface="virtual", channel=ch)
-    rx = can.Bus(interface="virtual", channel=ch)
-    yield tx, rx
-    tx.shutdown()
-    rx.shutdown()
 
 
 def _drain(rx: can.BusABC) -> list[can.Message]:
@@ -44,8 +34,8 @@ def test_sensor_set_follows_geometry_encoders(general: Geometry, planar9: Geomet
 
 
 @pytest.mark.parametrize("fd", [False, True], ids=["classic", "fd"])
-def test_frames_carry_the_ik_of_the_truth(general: Geometry, channel, tmp_path, fd: bool) -> None:
-    tx, rx = channel
+def test_frames_carry_the_ik_of_the_truth(general: Geometry, vbus, tmp_path, fd: bool) -> None:
+    tx, rx = vbus
     codec = Codec.from_dbc(fd=fd)
     truth = tmp_path / "truth.jsonl"
     sim = Simulator(general, Codec.from_dbc(fd=fd), tx, Sinusoid.default(general), NoiseModel(), rate_hz=200, truth_path=truth, realtime=False)
@@ -167,8 +157,8 @@ def test_trajectories(general: Geometry, tmp_path) -> None:
         make_trajectory("zigzag", general)
 
 
-def test_realtime_thread_start_stop(general: Geometry, channel, tmp_path) -> None:
-    tx, rx = channel
+def test_realtime_thread_start_stop(general: Geometry, vbus, tmp_path) -> None:
+    tx, rx = vbus
     truth = tmp_path / "t.csv"
     sim = Simulator(general, None, tx, rate_hz=500, truth_path=truth, jitter_s=2e-4, latency_s=1e-4)
     sim.start()
@@ -189,10 +179,10 @@ def test_run_needs_a_bus(general: Geometry) -> None:
         Simulator(general, rate_hz=0)
 
 
-def test_sim_command(channel, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_sim_command(vbus, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
     from hexapose.daemon.cli import main
 
-    tx, rx = channel
+    tx, rx = vbus
     truth = tmp_path / "truth.jsonl"
     name = tx.channel_info.removeprefix("Virtual bus channel ")
     rc = main(["sim", "-i", "virtual", "-c", name, "--samples", "20", "--fast", "--truth", str(truth), "--fault", "bad_crc=1"])
