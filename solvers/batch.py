@@ -18,6 +18,8 @@ inconsistent=3, no_solution=4; six_angles=1 ... lengths_only=5).
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
@@ -986,6 +988,391 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
     }  # fmt: skip
 
 
+# --------------------------------------------------------------------------- four_angles fast path
+#
+# The throughput path of issue #2 (>= 1 M poses/s): the whole four_angles
+# pipeline of one chunk (closed form -> gate -> linearise -> score -> refine)
+# on component-major float64 columns, one contiguous (M,) array per component
+# of p, R, J, N.  Every row that would leave the common case (a closed-form
+# failure, an exact branch radius needed, a faulty / inconsistent row, a
+# rank-deficient system, a non-finite step) is flagged `irregular` and solved
+# again by the general path above, so the fast path only has to be right on
+# the rows it keeps.  The differences to the general path are in the order of
+# floating-point operations only (round-off, ~1e-16 relative):
+# - cos/sin of the encoder angles from tan(t / 2) (numpy's float64 tan is
+#   vectorised, its sin/cos are not: ~5x slower per element);
+# - the two rotation roots phi = base +- acos(ratio) from the angle-sum
+#   identities (no atan2 / acos / sin / cos at all);
+# - the sensor weights folded into the Jacobian rows as they are formed.
+
+_POSE = 12
+"""Rows of a component-major pose block X (12, M): px, py, pz, then R row-major."""
+
+
+def _fast_ok(C: K.Consts, lay: _Layout, i: int, j: int) -> bool:
+    """Whether the fast path applies: exactly the four encoders of legs i, j, no passive legs, a usable pair."""
+    if lay.npass or lay.enc_cols != [(i, 1), (i, 2), (j, 1), (j, 2)]:
+        return False
+    pc = Mth.pair_consts(C, i, j)
+    return not pc.shared and all(o[4] >= 1e-12 for o in pc.others)
+
+
+def _cs_half(t: Array) -> tuple[Array, Array]:
+    """(cos t, sin t) from u = tan(t / 2): cos = (1 - u^2) / (1 + u^2), sin = 2 u / (1 + u^2)."""
+    u = np.tan(0.5 * t)
+    u2 = u * u
+    inv = 1.0 / (1.0 + u2)
+    return (1.0 - u2) * inv, (2.0 * inv) * u
+
+
+def _leg_point_f(C: K.Consts, i: int, rho: Array, t1: Array, t2: Array) -> tuple[Array, Array, Array]:
+    """B_i = a_i + rho n(t1, t2) as three (M,) columns (kernel.leg_point)."""
+    (ux, uy, uz), (vx, vy, vz), (wx, wy, wz), (ax, ay, az) = C.u[i], C.v[i], C.w[i], C.a[i]
+    c1, s1 = _cs_half(t1)
+    c2, s2 = _cs_half(t2)
+    k = rho * c2
+    m = rho * s2
+    kc, ks = k * c1, k * s1
+    return ax + m * ux + kc * wx - ks * vx, ay + m * uy + kc * wy - ks * vy, az + m * uz + kc * wz - ks * vz
+
+
+def _lin_f(C: K.Consts, i: int, j: int, meas: Array, X: Array, full: bool = True) -> dict[str, Array]:
+    """Linearise poses X (12, K) over the 10 measurements meas (10, K) of four_angles on legs i, j.
+
+    Returns res (10, K) weighted residuals, and with full: dx (6, K), ok, rr,
+    chi2_lin, step (as _LinB).  full=False: residuals only (no Jacobian).
+    """
+    K_ = X.shape[1]
+    wL, wE = C.wL, C.wE
+    px, py, pz = X[0], X[1], X[2]
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = X[3], X[4], X[5], X[6], X[7], X[8], X[9], X[10], X[11]
+    res = np.empty((10, K_))
+    J = np.empty((6, 10, K_)) if full else None
+    legs = {}
+    for row in range(6):
+        (ax, ay, az), (bx, by, bz) = C.a[row], C.b[row]
+        qx = r00 * bx + r01 * by + r02 * bz
+        qy = r10 * bx + r11 * by + r12 * bz
+        qz = r20 * bx + r21 * by + r22 * bz
+        dx = px + qx
+        dx -= ax
+        dy = py + qy
+        dy -= ay
+        dz = pz + qz
+        dz -= az
+        rho = dx * dx
+        rho += dy * dy
+        rho += dz * dz
+        np.sqrt(rho, out=rho)
+        r = res[row]
+        np.subtract(meas[row], rho, out=r)
+        r *= wL
+        if row in (i, j):
+            legs[row] = (dx, dy, dz, qx, qy, qz, rho)
+        if full:
+            inv = wL / rho
+            nx, ny, nz = J[0, row], J[1, row], J[2, row]  # type: ignore[index]
+            np.multiply(dx, inv, out=nx)
+            np.multiply(dy, inv, out=ny)
+            np.multiply(dz, inv, out=nz)
+            np.subtract(qy * nz, qz * ny, out=J[3, row])  # type: ignore[index]
+            np.subtract(qz * nx, qx * nz, out=J[4, row])  # type: ignore[index]
+            np.subtract(qx * ny, qy * nx, out=J[5, row])  # type: ignore[index]
+    row = 6
+    for leg in (i, j):
+        dx, dy, dz, qx, qy, qz, rho = legs[leg]
+        u, v, w = C.u[leg], C.v[leg], C.w[leg]
+        X_ = dx * w[0] + dy * w[1] + dz * w[2]
+        Y = -(dx * v[0] + dy * v[1] + dz * v[2])
+        hh = np.maximum(X_ * X_ + Y * Y, 1e-300)
+        # t1 = atan2(Y, X)
+        r = res[row]
+        np.subtract(meas[row], np.arctan2(Y, X_), out=r)
+        res[row] = _wrap(r)
+        res[row] *= wE
+        if full:
+            k = -wE / hh
+            gx = k * (X_ * v[0] + Y * w[0])
+            gy = k * (X_ * v[1] + Y * w[1])
+            gz = k * (X_ * v[2] + Y * w[2])
+            J[0, row], J[1, row], J[2, row] = gx, gy, gz  # type: ignore[index]
+            np.subtract(qy * gz, qz * gy, out=J[3, row])  # type: ignore[index]
+            np.subtract(qz * gx, qx * gz, out=J[4, row])  # type: ignore[index]
+            np.subtract(qx * gy, qy * gx, out=J[5, row])  # type: ignore[index]
+        row += 1
+        # t2 = atan2(s, h)
+        s = dx * u[0] + dy * u[1] + dz * u[2]
+        h = np.sqrt(hh)
+        r = res[row]
+        np.subtract(meas[row], np.arctan2(s, h), out=r)
+        r *= wE
+        if full:
+            r2 = rho * rho
+            k1 = wE * h / r2
+            k2 = wE * s / (h * r2)
+            gx = k1 * u[0] - k2 * (dx - s * u[0])
+            gy = k1 * u[1] - k2 * (dy - s * u[1])
+            gz = k1 * u[2] - k2 * (dz - s * u[2])
+            J[0, row], J[1, row], J[2, row] = gx, gy, gz  # type: ignore[index]
+            np.subtract(qy * gz, qz * gy, out=J[3, row])  # type: ignore[index]
+            np.subtract(qz * gx, qx * gz, out=J[4, row])  # type: ignore[index]
+            np.subtract(qx * gy, qy * gx, out=J[5, row])  # type: ignore[index]
+        row += 1
+    if not full:
+        return {"res": res}
+    Jc = [J[a] for a in range(6)]  # type: ignore[index]
+    N = [[None] * 6 for _ in range(6)]
+    for a in range(6):
+        for b in range(a + 1):
+            N[a][b] = N[b][a] = np.einsum("nm,nm->m", Jc[a], Jc[b])
+    g = [np.einsum("nm,nm->m", Jc[a], res) for a in range(6)]
+    dxT, ok, _L = _chol_solve_T(N, g)  # type: ignore[arg-type]
+    rr = np.einsum("nm,nm->m", res, res)
+    gdx = g[0] * dxT[0]
+    for a in range(1, 6):
+        gdx += g[a] * dxT[a]
+    e2 = C.ell * C.ell
+    step = dxT[0] * dxT[0] + dxT[1] * dxT[1] + dxT[2] * dxT[2] + e2 * (dxT[3] * dxT[3] + dxT[4] * dxT[4] + dxT[5] * dxT[5])
+    np.sqrt(step, out=step)
+    return {"res": res, "dx": dxT, "ok": ok, "rr": rr, "chi2": np.maximum(0.0, rr - gdx), "step": step}
+
+
+def _rotate_left_f(d: Array, X: Array) -> Array:
+    """Pose block X (12, K) moved by dx (6, K): p + dx[:3], Rot(dx[3:]) R (as _rotate_left)."""
+    d0, d1, d2 = d[3], d[4], d[5]
+    th2 = d0 * d0 + d1 * d1 + d2 * d2
+    small = th2 < 1e-16
+    th = np.sqrt(np.where(small, 1.0, th2))
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
+    q = (
+        (1.0 - b * (d1 * d1 + d2 * d2), -a * d2 + b * d0 * d1, a * d1 + b * d0 * d2),
+        (a * d2 + b * d0 * d1, 1.0 - b * (d0 * d0 + d2 * d2), -a * d0 + b * d1 * d2),
+        (-a * d1 + b * d0 * d2, a * d0 + b * d1 * d2, 1.0 - b * (d0 * d0 + d1 * d1)),
+    )
+    out = np.empty_like(X)
+    np.add(X[0], d[0], out=out[0])
+    np.add(X[1], d[1], out=out[1])
+    np.add(X[2], d[2], out=out[2])
+    for r in range(3):
+        qr0, qr1, qr2 = q[r]
+        for c in range(3):
+            o = out[3 + 3 * r + c]
+            np.multiply(qr0, X[3 + c], out=o)
+            o += qr1 * X[6 + c]
+            o += qr2 * X[9 + c]
+    return out
+
+
+def _quat_f(X: Array) -> Array:
+    """Quaternions (K, 4) of the rotations of pose block X (12, K) (as _quat_b)."""
+    R = np.empty((X.shape[1], 3, 3))
+    R.reshape(-1, 9)[:] = X[3:].T
+    return _quat_b(R)
+
+
+def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T2: Array, refine: bool, max_iter: int, tol: float) -> dict[str, Any]:
+    """four_angles on M rows (every row live: ranges and U-joint checked); see the section comment.
+
+    Returns the per-row results and `irregular` (M,) bool: rows to solve again with the general path.
+    """
+    M = L.shape[0]
+    pc = Mth.pair_consts(C, i, j)
+    Lc = np.ascontiguousarray(L.T)  # (6, M)
+    Bix, Biy, Biz = _leg_point_f(C, i, Lc[i], np.ascontiguousarray(T1[:, i]), np.ascontiguousarray(T2[:, i]))
+    Bjx, Bjy, Bjz = _leg_point_f(C, j, Lc[j], np.ascontiguousarray(T1[:, j]), np.ascontiguousarray(T2[:, j]))
+    meas = np.empty((10, M))
+    meas[:6] = Lc
+    meas[6], meas[7], meas[8], meas[9] = T1[:, i], T2[:, i], T1[:, j], T2[:, j]
+    # --- the rotation axis B_iB_j and its perpendicular frame (methods._perp_frame)
+    ex, ey, ez = Bjx - Bix, Bjy - Biy, Bjz - Biz
+    Dm = np.sqrt(ex * ex + ey * ey + ez * ez)
+    irregular = Dm < Mth.SHARED_JOINT_TOL
+    inv = 1.0 / Dm
+    ex *= inv
+    ey *= inv
+    ez *= inv
+    aX, aY, aZ = np.abs(ex), np.abs(ey), np.abs(ez)
+    c0_ = (aX <= aY) & (aX <= aZ)
+    c1_ = ~c0_ & (aY <= aZ)
+    kx, ky, kz = c0_.astype(float), c1_.astype(float), (~(c0_ | c1_)).astype(float)
+    gx, gy, gz = ky * ez - kz * ey, kz * ex - kx * ez, kx * ey - ky * ex
+    inv = 1.0 / np.sqrt(gx * gx + gy * gy + gz * gz)
+    gx *= inv
+    gy *= inv
+    gz *= inv
+    hx, hy, hz = ey * gz - ez * gy, ez * gx - ex * gz, ex * gy - ey * gx
+    mx, my, mz = (Bix + Bjx) * 0.5, (Biy + Bjy) * 0.5, (Biz + Bjz) * 0.5
+    # --- the other legs: quality of each one's root pair; the best-conditioned one gives the candidates
+    no = len(pc.others)
+    qual = np.empty((no, M))
+    GHR = np.empty((3, no, M))  # G, H, ratio per other leg
+    for col, (k, al, _be, _ga, d2, _chi) in enumerate(pc.others):
+        akx, aky, akz = C.a[k]
+        cx = mx + (al * ex - akx)
+        cy = my + (al * ey - aky)
+        cz = mz + (al * ez - akz)
+        G_ = GHR[0, col]
+        H_ = GHR[1, col]
+        np.multiply(cx, gx, out=G_)
+        G_ += cy * gy
+        G_ += cz * gz
+        np.multiply(cx, hx, out=H_)
+        H_ += cy * hy
+        H_ += cz * hz
+        A = np.sqrt((G_ * G_ + H_ * H_) * d2)
+        A *= 2.0
+        rho = Lc[k]
+        c = rho * rho - (cx * cx + cy * cy + cz * cz) - d2
+        ratio = GHR[2, col]
+        np.divide(c, A, out=ratio)
+        q = qual[col]
+        # (1 - ratio^2) A^2 / rho^2; NaN (A = 0) and |ratio| > 1 are not valid
+        np.multiply(ratio, ratio, out=q)
+        np.subtract(1.0, q, out=q)
+        q *= A * A / (rho * rho)
+        q[~((A > 0.0) & (np.abs(ratio) <= 1.0))] = -np.inf
+    best = np.argmax(qual, axis=0)
+    pick = best[None, None, :]
+    G_, H_, ratio = np.take_along_axis(GHR, np.broadcast_to(pick, (3, 1, M)), axis=1)[:, 0]
+    irregular |= ~np.isfinite(np.take_along_axis(qual, best[None], axis=0)[0])
+    kbest = np.array([o[0] for o in pc.others])[best]
+    cchi = np.array([math.cos(o[5]) for o in pc.others])[best]
+    schi = np.array([math.sin(o[5]) for o in pc.others])[best]
+    s = np.sqrt(np.maximum(0.0, 1.0 - ratio * ratio))
+    with np.errstate(divide="ignore"):
+        cond = 1.0 / s
+    irregular |= ~(cond <= Mth.ROOT_COND_LIMIT)
+    # phi = atan2(H, G) - chi +- acos(ratio), as cos / sin by the angle-sum identities
+    rinv = 1.0 / np.sqrt(G_ * G_ + H_ * H_)
+    ca, sa = G_ * rinv, H_ * rinv
+    cb, sb = ca * cchi + sa * schi, sa * cchi - ca * schi
+    cbr, sbr, cbs, sbs = cb * ratio, sb * ratio, cb * s, sb * s
+    cp = np.concatenate([cbr - sbs, cbr + sbs]).reshape(2, M)
+    sp = np.concatenate([sbr + cbs, sbr - cbs]).reshape(2, M)
+    # R_rc = e_r f_c + cos(phi) (g_r g_c + h_r h_c) + sin(phi) (h_r g_c - g_r h_c); p = Mid - R m
+    fc, gc, hc = pc.f, pc.g, pc.h
+    m0, m1, m2 = pc.m
+    fm, gm, hm = fc[0] * m0 + fc[1] * m1 + fc[2] * m2, gc[0] * m0 + gc[1] * m1 + gc[2] * m2, hc[0] * m0 + hc[1] * m1 + hc[2] * m2
+    er, gr, hr, mid = (ex, ey, ez), (gx, gy, gz), (hx, hy, hz), (mx, my, mz)
+    X2 = np.empty((_POSE, 2, M))  # both candidates: slot 0 = base + half, slot 1 = base - half
+    for r in range(3):
+        X2[r] = (mid[r] - fm * er[r]) - cp * (gm * gr[r] + hm * hr[r]) - sp * (gm * hr[r] - hm * gr[r])
+        for c in range(3):
+            o = X2[3 + 3 * r + c]
+            np.multiply(cp, gr[r] * gc[c] + hr[r] * hc[c], out=o)
+            o += sp * (hr[r] * gc[c] - gr[r] * hc[c])
+            o += er[r] * fc[c]
+    # --- gate (solving._gated): the lengths the closed form did not use, both candidates at once
+    kappa = 5.0 * np.maximum(1.0, cond)
+    sig_e = kappa / C.wE
+    Lmax = np.maximum(np.maximum(Lc[0], Lc[1]), np.maximum(np.maximum(Lc[2], Lc[3]), np.maximum(Lc[4], Lc[5])))
+    lim = S.GATE * (3.0 / C.wL + Lmax * sig_e) * C.wL
+    Xf = X2.reshape(_POSE, 2 * M)
+    px, py, pz = X2[0], X2[1], X2[2]
+    gated = np.zeros((2, M), dtype=bool)
+    rr = np.zeros((2, M))
+    for k, *_ in pc.others:
+        (ax, ay, az), (bx, by, bz) = C.a[k], C.b[k]
+        dx = px + (X2[3] * bx + X2[4] * by + X2[5] * bz) - ax
+        dy = py + (X2[6] * bx + X2[7] * by + X2[8] * bz) - ay
+        dz = pz + (X2[9] * bx + X2[10] * by + X2[11] * bz) - az
+        r = Lc[k] - np.sqrt(dx * dx + dy * dy + dz * dz)
+        r *= C.wL
+        r[:, kbest == k] = 0.0  # the leg the closed form used
+        gated |= np.abs(r) > lim
+        r *= r
+        rr += r
+    ga, gb = gated[0], gated[1]
+    rra, rrb = rr[0], rr[1]
+    both = ga & gb
+    # at least the best raw one is linearised
+    ga = np.where(both, ~(rra <= rrb), ga)
+    gb = np.where(both, rra <= rrb, gb)
+    # --- linearise: set 1 = each row's first kept candidate, set 2 = the b of rows keeping both
+    X1 = np.where(ga, X2[:, 1], X2[:, 0])
+    l1 = _lin_f(C, i, j, meas, X1)
+    two = np.nonzero(~ga & ~gb)[0]
+    l2 = _lin_f(C, i, j, meas[:, two], X2[:, 1][:, two]) if two.size else None
+    # candidate a's and b's scores: rr if the step leaves the branch, else chi2_lin; a gated one: its raw rr
+    dpx, dpy, dpz = X2[0, 0] - X2[0, 1], X2[1, 0] - X2[1, 1], X2[2, 0] - X2[2, 1]
+    rad = np.minimum(S.MAX_MOVE, 0.5 * np.sqrt(dpx * dpx + dpy * dpy + dpz * dpz))
+    lb = rad < S.MAX_MOVE  # only a lower bound of the radius: exact needed if a step exceeds it
+    step1 = l1["step"]
+    irregular |= ~l1["ok"] | (lb & (step1 > rad))
+    score1 = np.where(step1 > rad, l1["rr"], l1["chi2"])
+    sa = np.where(ga, rra, score1)  # a kept -> a is in set 1
+    sb = np.where(ga, score1, rrb)  # a gated -> b is in set 1 (b kept)
+    if l2 is not None:
+        st2 = l2["step"]
+        irregular[two] |= ~l2["ok"] | (lb[two] & (st2 > rad[two]))
+        sb[two] = np.where(st2 > rad[two], l2["rr"], l2["chi2"])
+    pick_b = sb < sa
+    runner = np.where(pick_b, sa, sb)
+    dof = 6 + 4 - 6
+    T = K.chi2_threshold(dof)
+    ambiguous = runner <= T
+    # the best must be a linearised candidate (it is, unless every kept one scores worse than a gated one)
+    irregular |= np.where(pick_b, gb, ga)
+    from_2 = pick_b & ~ga  # best = b and a was kept: b's data is in set 2
+    Xbest = np.where(pick_b, X2[:, 1], X2[:, 0])
+    Xalt = np.where(pick_b, X2[:, 0], X2[:, 1])
+    b_dx = l1["dx"]
+    b_chi2 = l1["chi2"]
+    if l2 is not None and np.any(from_2):
+        f2 = np.nonzero(from_2[two])[0]
+        b_dx[:, two[f2]] = l2["dx"][:, f2]
+        b_chi2[two[f2]] = l2["chi2"][f2]
+    if refine:
+        X = Xbest.copy()
+        its = np.zeros(M, dtype=np.int64)
+        acc = np.zeros(M)
+        rho_min = np.maximum(1e-3, np.minimum(np.minimum(np.minimum(Lc[0], Lc[1]), np.minimum(Lc[2], Lc[3])), np.minimum(Lc[4], Lc[5])))
+        e2 = C.ell * C.ell
+        a = None  # active rows: None = all
+        dx = b_dx
+        for it in range(max_iter):
+            Xa = X if a is None else X[:, a]
+            Xn = _rotate_left_f(dx, Xa)
+            s = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2] + e2 * (dx[3] * dx[3] + dx[4] * dx[4] + dx[5] * dx[5])
+            np.sqrt(s, out=s)
+            if a is None:
+                its += 1
+                acc += s
+                X = Xn
+                irregular |= ~np.isfinite(s) | (acc > rad)
+                stop = (s < tol) | (s * s / rho_min < tol)
+                cont = np.nonzero(~stop)[0]
+            else:
+                its[a] += 1
+                acc[a] += s
+                X[:, a] = Xn
+                irregular[a] |= ~np.isfinite(s) | (acc[a] > rad[a])
+                stop = (s < tol) | (s * s / rho_min[a] < tol)
+                cont = a[~stop]
+            if cont.size == 0 or it == max_iter - 1:
+                break
+            nl = _lin_f(C, i, j, meas[:, cont], X[:, cont])
+            # a singular system mid-way keeps the current pose (as the single form)
+            okc = nl["ok"]
+            a = cont[okc]
+            dx = nl["dx"][:, okc]
+            if a.size == 0:
+                break
+        chi2 = np.einsum("nm,nm->m", *(2 * [_lin_f(C, i, j, meas, X, full=False)["res"]]))
+        kept = np.ones(M, dtype=bool)
+    else:
+        X = Xbest
+        its = np.zeros(M, dtype=np.int64)
+        kept = np.zeros(M, dtype=bool)
+        chi2 = b_chi2
+    irregular |= chi2 > T  # inconsistent: the w-test of the general path names the worst sensor
+    return {
+        "X": X, "Xalt": Xalt, "status": np.where(ambiguous, AMBIGUOUS, UNIQUE).astype(np.int8), "cost": chi2 / dof,
+        "iterations": its, "refined": kept, "condition": cond, "irregular": irregular,
+    }  # fmt: skip
+
+
 # --------------------------------------------------------------------------- Newton (vectorised)
 
 
@@ -1054,6 +1441,7 @@ def solve_batch(
     max_iterations: int = S.DEFAULT_MAX_ITERATIONS,
     tol: float = S.DEFAULT_TOL,
     residuals: bool = False,
+    threads: int | None = 1,
 ) -> BatchSolution:
     """Solve N measurements; same results as N calls of :func:`hexapose.solvers.solve`.
 
@@ -1063,6 +1451,14 @@ def solve_batch(
     Pose for every row, or (positions (N, 3), quaternions (N, 4)); default the
     home pose.  residuals=True adds ``residual_names``/``residuals`` (N, n)
     attributes per sensor pattern (only when every row has the same pattern).
+
+    threads: worker threads over the CHUNK-row chunks (None = os.cpu_count();
+    default 1 = none).  numpy releases the GIL inside its elementwise loops,
+    but most of this pipeline's operations are too short for a second thread
+    to win against the GIL hand-over (measured: 2 threads slower on 2 cores),
+    hence the default.  The results are identical whatever the thread count
+    (each row's result depends on its own data only; a chunk writes only its
+    own rows).
 
     Invalid rows (a non-positive or non-finite length) raise MeasurementError
     naming the row, as Measurement would.
@@ -1101,90 +1497,147 @@ def solve_batch(
         keys, inverse = code[:1], np.zeros(N, dtype=np.intp)
     else:
         keys, inverse = np.unique(code, return_inverse=True)
-    res_arr = None
     chunks = []
     for gk in range(keys.shape[0]):
         members = np.nonzero(inverse == gk)[0]
         chunks.extend(members[c : c + CHUNK] for c in range(0, members.size, CHUNK))
-    for idx in chunks:
-        has_t1 = h1[idx[0]].tolist()
-        has_t2 = h2[idx[0]].tolist()
-        lay = _Layout(C, has_t1, has_t2, P.shape[1])
-        # _resolve works on presence only: ask it with a representative Obs
-        rep = _obs_from_row(L[idx[0]], T1[idx[0]], T2[idx[0]], P[idx[0]], npg)
-        meth, legs0, why = S._resolve(geometry, C, rep, method, legs)
-        code = S.METHOD_CODES[meth]
-        out.method[idx] = code
-        if why:
-            out.status[idx] = NO_SOLUTION
-            for r in idx:
-                out.messages[int(r)] = why
-            continue
-        Lg, T1g, T2g, Pg = _rows(L, idx), _rows(T1, idx), _rows(T2, idx), _rows(P, idx)
-        fail = np.full(idx.size, OK, dtype=np.int8)
-        msg = np.full(idx.size, "", dtype=object)
-        cond = np.full(idx.size, np.nan)
-        # U-joint singularity on the legs the method uses, then the ranges (as solve)
-        for i in legs0 or ():
-            if has_t2[i]:
-                sing = (np.abs(T2g[:, i]) > math.pi / 2 - Mth.T2_SINGULAR) & (fail == OK)
-                for r in np.nonzero(sing)[0]:
-                    msg[r] = f"leg {i + 1}: |t2| = {math.degrees(abs(T2g[r, i])):.3f} deg is at the U-joint singularity (90 deg): t1 carries no information"
-                fail[sing] = DEGENERATE
-                cond[sing] = np.inf
-        _ranges_b(C, Lg, T1g, T2g, Pg, has_t1, has_t2, fail, msg)
-        meas = _measured(lay, Lg, Pg, T1g, T2g)
-        if residuals and keys.shape[0] == 1:
-            res_arr = np.full((N, lay.n), np.nan)
-            out.residual_names = lay.names  # type: ignore[attr-defined]
-        live = np.nonzero(fail == OK)[0]
-        if meth == "lengths_only":
-            _batch_newton(C, geometry, lay, meas, prior, idx, live, fail, msg, cond, out, tol=S.NEWTON_TOL)
-        elif live.size:
-            a, b_, c_, d_ = _rows(Lg, live), _rows(T1g, live), _rows(T2g, live), _rows(Pg, live)
-            if meth == "four_angles":
-                cf = _cf_four(C, geometry, lay, a, b_, c_, legs0[0], legs0[1])  # type: ignore[index]
-            elif meth == "six_angles":
-                cf = _cf_six(C, geometry, lay, a, b_, c_, legs0[0], legs0[1], legs0[2])  # type: ignore[index]
-            elif meth == "three_angles":
-                cf = _cf_three(C, geometry, lay, a, b_, c_, legs0[0], legs0[1])  # type: ignore[index]
-            else:
-                cf = _cf_passive(C, geometry, lay, a, d_)
-            fail[live] = cf.fail
-            cfail = np.nonzero(cf.fail != OK)[0]
-            msg[live[cfail]] = cf.message[cfail]
-            cond[live] = cf.condition
-            sub = np.full((live.size, lay.n), np.nan) if res_arr is not None else None
-            if np.any(cf.fail == OK):
-                r = _select_b(C, geometry, lay, _rows(meas, live), cf, refine, max_iterations, tol, sub)
-                rows = idx[live[r["rows"]]]
-                out.position[rows] = r["p"]
-                out.quaternion[rows] = _quat_b(r["R"])
-                out.status[rows] = r["status"]
-                out.cost[rows] = r["cost"]
-                out.iterations[rows] = r["iterations"]
-                out.refined[rows] = r["refined"]
-                out.worst[rows] = r["worst"]
-                out.n_candidates[rows] = r["n_candidates"]
-                ap = r["alt_p"]
-                alt_ok = np.isfinite(ap[:, 0]) & np.isfinite(ap[:, 1]) & np.isfinite(ap[:, 2])
-                if np.all(alt_ok):
-                    out.alt_position[rows] = r["alt_p"]
-                    out.alt_quaternion[rows] = _quat_b(r["alt_R"])
-                elif np.any(alt_ok):
-                    out.alt_position[rows[alt_ok]] = r["alt_p"][alt_ok]
-                    out.alt_quaternion[rows[alt_ok]] = _quat_b(r["alt_R"][alt_ok])
-            if res_arr is not None and sub is not None:
-                res_arr[idx[live]] = sub
-        out.condition[idx] = cond
-        failed = np.nonzero(fail != OK)[0]
-        out.status[idx[failed]] = fail[failed]
-        for r in failed:
-            out.messages[int(idx[r])] = str(msg[r])
+    res_arr = None
+    if residuals and keys.shape[0] == 1 and N:
+        lay0 = _Layout(C, h1[0].tolist(), h2[0].tolist(), P.shape[1])
+        res_arr = np.full((N, lay0.n), np.nan)
+        out.residual_names = lay0.names  # type: ignore[attr-defined]
+    args = (C, geometry, L, T1, T2, P, h1, h2, npg, method, legs, refine, max_iterations, tol, prior, res_arr, out)
+    nt = _threads(threads, len(chunks))
+    if nt > 1:
+        # numpy releases the GIL inside its ufunc loops: chunks solve in parallel.  Each chunk
+        # writes only its own rows of `out`, and a row's result depends on its own data only,
+        # so the results are the same whatever the thread count.
+        with ThreadPoolExecutor(max_workers=nt) as ex:
+            for _ in ex.map(lambda idx: _solve_chunk(idx, *args), chunks):
+                pass
+    else:
+        for idx in chunks:
+            _solve_chunk(idx, *args)
     if res_arr is not None:
         out.residuals = res_arr  # type: ignore[attr-defined]
     return out
 
+
+def _threads(threads: int | None, n_chunks: int) -> int:
+    """Worker threads for n_chunks chunks: `threads` (None = os.cpu_count()), at most one per chunk."""
+    if threads is None:
+        threads = os.cpu_count() or 1
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    return max(1, min(threads, n_chunks))
+
+
+def _put(dst: Array, rows: np.ndarray, val: Array) -> None:
+    """dst[rows] = val; a slice assignment when rows is one contiguous run (no fancy-index scatter)."""
+    if rows.size and int(rows[-1]) - int(rows[0]) == rows.size - 1:
+        dst[int(rows[0]) : int(rows[-1]) + 1] = val
+    else:
+        dst[rows] = val
+
+
+def _solve_chunk(
+    idx: np.ndarray, C: K.Consts, geometry: Geometry, L: Array, T1: Array, T2: Array, P: Array, h1: np.ndarray, h2: np.ndarray, npg: int,
+    method: str, legs: Sequence[int] | None, refine: bool, max_iterations: int, tol: float, prior: Pose | tuple[Array, Array] | None,
+    res_arr: Array | None, out: BatchSolution,
+) -> None:
+    """Solve the rows idx (one sensor pattern, at most CHUNK rows) into their rows of `out`."""
+    has_t1 = h1[idx[0]].tolist()
+    has_t2 = h2[idx[0]].tolist()
+    lay = _Layout(C, has_t1, has_t2, P.shape[1])
+    # _resolve works on presence only: ask it with a representative Obs
+    rep = _obs_from_row(L[idx[0]], T1[idx[0]], T2[idx[0]], P[idx[0]], npg)
+    meth, legs0, why = S._resolve(geometry, C, rep, method, legs)
+    _put(out.method, idx, S.METHOD_CODES[meth])
+    if why:
+        out.status[idx] = NO_SOLUTION
+        for r in idx:
+            out.messages[int(r)] = why
+        return
+    Lg, T1g, T2g, Pg = _rows(L, idx), _rows(T1, idx), _rows(T2, idx), _rows(P, idx)
+    fail = np.full(idx.size, OK, dtype=np.int8)
+    msg = np.full(idx.size, "", dtype=object)
+    cond = np.full(idx.size, np.nan)
+    # U-joint singularity on the legs the method uses, then the ranges (as solve)
+    for i in legs0 or ():
+        if has_t2[i]:
+            sing = (np.abs(T2g[:, i]) > math.pi / 2 - Mth.T2_SINGULAR) & (fail == OK)
+            for r in np.nonzero(sing)[0]:
+                msg[r] = f"leg {i + 1}: |t2| = {math.degrees(abs(T2g[r, i])):.3f} deg is at the U-joint singularity (90 deg): t1 carries no information"
+            fail[sing] = DEGENERATE
+            cond[sing] = np.inf
+    _ranges_b(C, Lg, T1g, T2g, Pg, has_t1, has_t2, fail, msg)
+    live = np.nonzero(fail == OK)[0]
+    if meth == "four_angles" and live.size and res_arr is None and _fast_ok(C, lay, legs0[0], legs0[1]):  # type: ignore[index]
+        with np.errstate(all="ignore"):
+            f = _fast_four(C, lay, legs0[0], legs0[1], _rows(Lg, live), _rows(T1g, live), _rows(T2g, live), refine, max_iterations, tol)  # type: ignore[index]
+        irr = f["irregular"]
+        if np.any(irr):
+            reg = np.nonzero(~irr)[0]
+            X, Xalt = f["X"][:, reg], f["Xalt"][:, reg]
+            vals = {k: f[k][reg] for k in ("status", "cost", "iterations", "refined", "condition")}
+        else:
+            reg = None
+            X, Xalt, vals = f["X"], f["Xalt"], f
+        lr = live if reg is None else live[reg]
+        rows = _rows(idx, lr)
+        _put(out.position, rows, X[:3].T)
+        _put(out.quaternion, rows, _quat_f(X))
+        _put(out.alt_position, rows, Xalt[:3].T)
+        _put(out.alt_quaternion, rows, _quat_f(Xalt))
+        for k in ("status", "cost", "iterations", "refined"):
+            _put(getattr(out, k), rows, vals[k])
+        _put(out.n_candidates, rows, 2)
+        cond[lr] = vals["condition"]
+        live = live[irr]  # the rest: the general path
+    meas = _measured(lay, Lg, Pg, T1g, T2g)
+    if meth == "lengths_only":
+        _batch_newton(C, geometry, lay, meas, prior, idx, live, fail, msg, cond, out, tol=S.NEWTON_TOL)
+    elif live.size:
+        a, b_, c_, d_ = _rows(Lg, live), _rows(T1g, live), _rows(T2g, live), _rows(Pg, live)
+        if meth == "four_angles":
+            cf = _cf_four(C, geometry, lay, a, b_, c_, legs0[0], legs0[1])  # type: ignore[index]
+        elif meth == "six_angles":
+            cf = _cf_six(C, geometry, lay, a, b_, c_, legs0[0], legs0[1], legs0[2])  # type: ignore[index]
+        elif meth == "three_angles":
+            cf = _cf_three(C, geometry, lay, a, b_, c_, legs0[0], legs0[1])  # type: ignore[index]
+        else:
+            cf = _cf_passive(C, geometry, lay, a, d_)
+        fail[live] = cf.fail
+        cfail = np.nonzero(cf.fail != OK)[0]
+        msg[live[cfail]] = cf.message[cfail]
+        cond[live] = cf.condition
+        sub = np.full((live.size, lay.n), np.nan) if res_arr is not None else None
+        if np.any(cf.fail == OK):
+            r = _select_b(C, geometry, lay, _rows(meas, live), cf, refine, max_iterations, tol, sub)
+            rows = idx[live[r["rows"]]]
+            out.position[rows] = r["p"]
+            out.quaternion[rows] = _quat_b(r["R"])
+            out.status[rows] = r["status"]
+            out.cost[rows] = r["cost"]
+            out.iterations[rows] = r["iterations"]
+            out.refined[rows] = r["refined"]
+            out.worst[rows] = r["worst"]
+            out.n_candidates[rows] = r["n_candidates"]
+            ap = r["alt_p"]
+            alt_ok = np.isfinite(ap[:, 0]) & np.isfinite(ap[:, 1]) & np.isfinite(ap[:, 2])
+            if np.all(alt_ok):
+                out.alt_position[rows] = r["alt_p"]
+                out.alt_quaternion[rows] = _quat_b(r["alt_R"])
+            elif np.any(alt_ok):
+                out.alt_position[rows[alt_ok]] = r["alt_p"][alt_ok]
+                out.alt_quaternion[rows[alt_ok]] = _quat_b(r["alt_R"][alt_ok])
+        if res_arr is not None and sub is not None:
+            res_arr[idx[live]] = sub
+    _put(out.condition, idx, cond)
+    failed = np.nonzero(fail != OK)[0]
+    out.status[idx[failed]] = fail[failed]
+    for r in failed:
+        out.messages[int(idx[r])] = str(msg[r])
 
 def _colreduce(op: Any, A: Array, k: int) -> Array:
     """op.reduce over the first k columns of A (M, n) as k - 1 whole-column ops (a row-wise reduce of short rows is slow)."""

@@ -124,3 +124,26 @@ def test_batch_quaternion_matches_matrix_to_quat_on_every_branch() -> None:
     small = R[np.trace(R, axis1=1, axis2=2) > 1.5]  # the trace-only fast path
     assert small.shape[0] > 100
     assert np.abs(_quat_b(small) - matrix_to_quat(small)).max() < 1e-15
+
+
+@pytest.mark.parametrize("method", ["four_angles", "six_angles"])
+def test_batch_threads_give_identical_results(method: str) -> None:
+    """Chunks solved on 2 threads: every output bit-identical to 1 thread (several chunks, clean and faulty rows)."""
+    from hexapose.solvers.batch import CHUNK
+
+    g = Geometry.example("general-6-6")
+    n = 2 * CHUNK + 500
+    pos, q = workspace_poses(g, n, seed=11)
+    exact = inverse_kinematics_batch(g, pos, q)
+    rng = np.random.default_rng(5)
+    noisy = apply_noise_batch(exact, NoiseModel.from_geometry(g), rng)
+    biased = apply_noise_batch(exact, NoiseModel.from_geometry(g, bias={"L4": 5e-3}), rng)
+    rd = {k: np.where(np.arange(n)[:, None] % 7 == 0, biased[k], noisy[k]) for k in exact}
+    L, t1, t2, P = readings(g, method, rd)
+    for refine in (True, False):
+        a = solve_batch(g, L, t1, t2, P, method=method, refine=refine, threads=1)
+        b = solve_batch(g, L, t1, t2, P, method=method, refine=refine, threads=2)
+        assert 0 < np.sum(a.status == 3) < n  # some faulty rows are flagged, most are not
+        for f in ("position", "quaternion", "alt_position", "alt_quaternion", "cost", "condition", "status", "iterations", "refined", "n_candidates", "worst"):
+            assert np.array_equal(getattr(a, f), getattr(b, f), equal_nan=f not in ("status", "iterations", "refined", "n_candidates", "worst")), f
+        assert a.messages == b.messages
