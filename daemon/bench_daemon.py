@@ -10,8 +10,8 @@ the classic CAN profile (``hexapose.dbc``), 1 kHz the CAN FD profile
 Figures per rate: deadline misses (count and % of ticks), rate achieved,
 input-to-output latency (newest input frame's receive timestamp -> pose frames
 sent, p50/p99), loop-thread CPU per tick (``time.thread_time``), daemon CPU in
-% of one core (process CPU minus the simulator thread's, over wall time: loop,
-recorder and status threads together), stale ticks.  ``quick``: 2 s per rate.
+% of one core (process CPU minus the simulator thread's, plus the recorder's child
+process, over wall time: loop, recorder and status together), stale ticks.  ``quick``: 2 s per rate.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def run(quick: bool) -> list[dict[str, Any]]:
         )
         lat = s["latency_ms"]
         cpu = s["tick_cpu_ms"]  # the daemon's sliding window: the last 4096 ticks
-        daemon_cpu_s = s["process_cpu_s"] - (s["sim_cpu_s"] if s["sim_cpu_s"] == s["sim_cpu_s"] else 0.0)
+        daemon_cpu_s = s["process_cpu_s"] - (s["sim_cpu_s"] if s["sim_cpu_s"] == s["sim_cpu_s"] else 0.0) + s["recorder_process_cpu_s"]
         per_tick_all_us = 1e6 * daemon_cpu_s / ticks
         out += [
             {"name": f"{tag} deadline misses", "unit": "ticks", "median": s["deadline_misses"], "p99": s["deadline_misses"],
@@ -60,7 +60,7 @@ def run(quick: bool) -> list[dict[str, Any]]:
              "n": cpu["n"], "note": "time.thread_time of the loop thread around one tick (solve, encode, send, record); "
                                     f"mean incl. receiving {1e6 * s['loop_cpu_percent'] / 100.0 / rate:.0f} us"},
             {"name": f"{tag} daemon CPU", "unit": "% of one core", "median": s["daemon_cpu_percent"], "p99": s["daemon_cpu_percent"],
-             "target": "<= 50" if rate == 1000 else "", "note": f"process CPU minus the simulator thread's; loop thread alone {s['loop_cpu_percent']:.1f} %"},
+             "target": "<= 50" if rate == 1000 else "", "note": f"process CPU minus the simulator thread's, plus the recorder's child process ({100.0 * s['recorder_process_cpu_s'] / max(1e-9, s['duration_s']):.1f} %); loop thread alone {s['loop_cpu_percent']:.1f} %"},
             {"name": f"{tag} daemon CPU per tick", "unit": "us", "median": per_tick_all_us, "p99": per_tick_all_us, "n": ticks,
              "target": f"<= {0.5e6 / rate:.0f}" if rate == 1000 else "",
              "note": f"all daemon threads (loop, recorder, status) / ticks; x {rate:g} Hz = {per_tick_all_us * rate / 1e4:.1f} % of one core at the nominal rate"},

@@ -173,6 +173,9 @@ class RecordingSection:
     rotate_size_mb, rotate_interval_s: start a new file after this size (MB) / time (s); 0 = never.
     retention_files, retention_mb: keep at most this many files / MB in total; 0 = no limit.
     queue_size: records the loop may queue before the recorder drops (and counts) them.
+    process: run the MCAP writer in a child process (hexapose.replay.recorder_process), so
+        that its JSON and MCAP work never holds the loop thread's GIL; false = a thread of
+        the daemon's own process.
     """
 
     enabled: bool = True
@@ -182,6 +185,7 @@ class RecordingSection:
     retention_files: int = 0
     retention_mb: float = 0.0
     queue_size: int = 65536
+    process: bool = True
 
 
 @dataclass(frozen=True)
@@ -419,7 +423,7 @@ def config_from_dict(data: Mapping[str, Any], *, source: str = "<dict>", base_di
 
     # [recording]
     r = t["recording"]
-    v.keys(r, {"enabled", "directory", "rotate_size_mb", "rotate_interval_s", "retention_files", "retention_mb", "queue_size"}, "recording.")
+    v.keys(r, {"enabled", "directory", "rotate_size_mb", "rotate_interval_s", "retention_files", "retention_mb", "queue_size", "process"}, "recording.")
     rdir = v.opt_text(r, "recording.directory", None)
     recording = RecordingSection(
         enabled=v.flag(r, "recording.enabled", True),
@@ -429,6 +433,7 @@ def config_from_dict(data: Mapping[str, Any], *, source: str = "<dict>", base_di
         retention_files=v.integer(r, "recording.retention_files", 0, lo=0),
         retention_mb=v.num(r, "recording.retention_mb", 0.0, lo=0.0),
         queue_size=v.integer(r, "recording.queue_size", 65536, lo=16),
+        process=v.flag(r, "recording.process", True),
     )
 
     # [status]

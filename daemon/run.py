@@ -178,7 +178,10 @@ class Daemon:
         if not r.enabled:
             return None
         try:
-            from hexapose.replay.recorder import Recorder
+            if r.process:
+                from hexapose.replay.recorder_process import RecorderProcess as Recorder
+            else:
+                from hexapose.replay.recorder import Recorder
         except ImportError as exc:
             raise RecordingError(f"recording is enabled but the recorder is not available: {exc}") from exc
         geometry_file = self.config.geometry.file

@@ -1,0 +1,483 @@
+"""The MCAP recorder in a child process, so that the loop thread keeps the GIL.
+
+:class:`RecorderProcess` has the caller-side API of
+:class:`~hexapose.replay.recorder.Recorder` (``frame_in``, ``frame_out``,
+``sample_set``, ``solution``, ``diagnostics``, ``rotate``, ``start``,
+``close``, ``state``, ``files``) and runs a real :class:`Recorder` in a child
+Python process (``python -m hexapose.replay.recorder_process FD``).
+
+Why a process: in the daemon's process the writer thread's JSON formatting and
+MCAP writing (about a fifth of a core at 1 kHz) holds the GIL whenever it runs,
+and the loop thread, woken by a CAN frame, then waits up to the interpreter's
+switch interval before it runs: at 1 kHz that wait alone made several percent
+of the ticks miss their deadline.  In a child the writer runs on the other core
+and the loop thread only pays for handing the records over.
+
+Caller side (the loop thread): each call appends a tuple of plain values to a
+list (no syscall, no lock).  :meth:`~RecorderProcess.solution` (once per tick)
+and :meth:`~RecorderProcess.diagnostics` send that batch as one ``marshal``-ed
+message on a non-blocking ``AF_UNIX``/``SOCK_SEQPACKET`` socket (messages
+arrive whole and in order; a full socket refuses a whole message, never half
+of one).  A refused message waits in an outgoing queue bounded by
+``queue_size`` records; past that, records are dropped and counted per topic,
+as the in-process recorder does with its full queue.  The loop never waits.
+
+Child side: reads the batches, feeds its Recorder (whose own bounded queue and
+writer thread work as in-process), and sends its :meth:`Recorder.state` back
+(JSON, about every 0.1 s, and a final one).  It ignores SIGINT, SIGTERM and
+SIGHUP: the parent decides (``rotate``, ``close``).  On end of file (the daemon
+died, SIGKILL included) it writes everything it received and finishes the
+file, so a crash of the daemon loses nothing that reached the child.
+"""
+
+from __future__ import annotations
+
+import json
+import marshal
+import os
+import pickle
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any, Mapping
+
+from hexapose.solvers.errors import RecordingError
+
+from .recorder import Recorder, _read_source
+
+_RX, _TX, _SAMPLE, _SOLUTION, _DIAG = range(5)
+_TOPICS = ("/can/rx", "/can/tx", "/hexapose/sample_set", "/hexapose/solution", "/hexapose/diagnostics")
+
+# message types (the first byte of every socket message)
+_INIT_PART = b"i"  # parent -> child: a part of the pickled Recorder arguments
+_INIT_END = b"I"  # ... its last part
+_BATCH_MARSHAL = b"B"  # a batch of records, marshal
+_BATCH_PICKLE = b"P"  # a batch of records, pickle (values marshal cannot carry)
+_ROTATE = b"R"
+_CLOSE = b"C"
+_STATE = b"S"  # child -> parent: Recorder.state() as JSON
+
+_MAX_MESSAGE = 48 * 1024
+"""Bytes per socket message: well below the kernel's default socket buffer (~208 KiB)."""
+_BATCH_ITEMS = 256
+"""Records per batch message at most (a batch of CAN FD frames stays below _MAX_MESSAGE)."""
+START_TIMEOUT = 20.0
+"""s: how long start() waits for the child's first state (interpreter start-up and imports)."""
+
+_EXT, _FD, _BRS, _ERR, _RTR = 1, 2, 4, 8, 16
+
+
+class _Frame:
+    """The attributes of a ``can.Message`` the recorder reads (rebuilt in the child)."""
+
+    __slots__ = ("timestamp", "arbitration_id", "data", "dlc", "is_extended_id", "is_fd", "bitrate_switch", "is_error_frame", "is_remote_frame")
+
+    def __init__(self, timestamp: float, arbitration_id: int, flags: int, dlc: int, data: bytes):
+        self.timestamp = timestamp
+        self.arbitration_id = arbitration_id
+        self.data = data
+        self.dlc = dlc
+        self.is_extended_id = bool(flags & _EXT)
+        self.is_fd = bool(flags & _FD)
+        self.bitrate_switch = bool(flags & _BRS)
+        self.is_error_frame = bool(flags & _ERR)
+        self.is_remote_frame = bool(flags & _RTR)
+
+
+def _flags(msg: Any) -> int:
+    return (
+        (_EXT if msg.is_extended_id else 0)
+        | (_FD if msg.is_fd else 0)
+        | (_BRS if msg.bitrate_switch else 0)
+        | (_ERR if msg.is_error_frame else 0)
+        | (_RTR if msg.is_remote_frame else 0)
+    )
+
+
+def _encode_batch(items: list[tuple[Any, ...]]) -> bytes:
+    """One batch message: marshal (fast, plain Python values) or pickle (numpy values and the like)."""
+    try:
+        return _BATCH_MARSHAL + marshal.dumps(items)
+    except ValueError:
+        return _BATCH_PICKLE + pickle.dumps(items, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+class RecorderProcess:
+    """A :class:`Recorder` running in a child process (see the module docstring).
+
+    Takes the keyword arguments of :class:`Recorder` (validated here, in the
+    caller, so that a wrong setting stops start-up with the same message).
+    The DBC and geometry are read here and handed over as bytes.
+    """
+
+    def __init__(self, directory: str | os.PathLike[str] | None = None, **kwargs: Any) -> None:
+        for key in ("dbc", "geometry"):
+            if isinstance(kwargs.get(key), (str, os.PathLike)):
+                kwargs[key] = _read_source(kwargs[key], "DBC" if key == "dbc" else "geometry")
+        probe = Recorder(directory, **kwargs)  # validation only: raises RecordingError like Recorder
+        self.directory = probe.directory
+        self.queue_size = probe.queue_size
+        self._kwargs = {**kwargs, "directory": str(probe.directory)}
+        self._batch: list[tuple[Any, ...]] = []
+        self._out: deque[tuple[bytes, list[int]]] = deque()  # refused messages and their record counts per kind
+        self._out_records = 0
+        self._dropped = [0, 0, 0, 0, 0]
+        self._accepting = False
+        self._rotate_req = False
+        self._sock: socket.socket | None = None
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._lock = threading.Lock()  # state reads (status thread and loop thread)
+        self._child: dict[str, Any] = {"state": "idle", "file": None, "files": 0, "written": 0, "dropped": 0,
+                                       "dropped_by_topic": {}, "queued": 0, "error": None, "files_list": []}
+        self._error: str | None = None
+        self._closed = False
+
+    # ------------------------------------------------------------------ caller side (the loop)
+
+    def frame_in(self, msg: Any, t_ns: int | None = None) -> None:
+        """Record a received ``can.Message`` (time: `t_ns` wall-clock ns, else its timestamp).  Never blocks."""
+        if self._accepting:
+            self._batch.append((_RX, t_ns, msg.timestamp, msg.arbitration_id, _flags(msg), msg.dlc, bytes(msg.data)))
+        else:
+            self._dropped[_RX] += 1
+
+    def frame_out(self, msg: Any, t_ns: int | None = None) -> None:
+        """Record a sent ``can.Message``; `t_ns` = send time (wall-clock ns, default now)."""
+        if self._accepting:
+            self._batch.append((_TX, time.time_ns() if t_ns is None else t_ns, 0.0, msg.arbitration_id, _flags(msg), msg.dlc, bytes(msg.data)))
+        else:
+            self._dropped[_TX] += 1
+
+    def sample_set(self, t_ns: int, sample: int, values: Mapping[str, float]) -> None:
+        """Record the coherent sample set handed to a solve (t_ns: wall-clock ns; values in m / rad)."""
+        if self._accepting:
+            self._batch.append((_SAMPLE, t_ns, sample, dict(values)))
+        else:
+            self._dropped[_SAMPLE] += 1
+
+    def solution(self, t_ns: int, record: Mapping[str, Any]) -> None:
+        """Record one tick's decision, then hand the tick's records to the child."""
+        if self._accepting:
+            self._batch.append((_SOLUTION, t_ns, record))
+            self._flush()
+        else:
+            self._dropped[_SOLUTION] += 1
+
+    def diagnostics(self, t_ns: int, record: Mapping[str, Any]) -> None:
+        """Record the daemon's diagnostics; the recorder's state (both processes) is added."""
+        if self._accepting:
+            rec = dict(record)
+            rec.setdefault("recorder", self.state())
+            self._batch.append((_DIAG, t_ns, rec))
+            self._flush()
+        else:
+            self._dropped[_DIAG] += 1
+
+    def _flush(self) -> None:
+        """Queue the batch as messages and send what the socket takes now (never waits)."""
+        batch = self._batch
+        if len(batch) > 0:
+            self._batch = []
+            for k in range(0, len(batch), _BATCH_ITEMS):
+                part = batch[k : k + _BATCH_ITEMS]
+                counts = [0, 0, 0, 0, 0]
+                for it in part:
+                    counts[it[0]] += 1
+                if self._out_records + len(part) > self.queue_size:
+                    for i, c in enumerate(counts):
+                        self._dropped[i] += c
+                    continue
+                self._out.append((_encode_batch(part), counts))
+                self._out_records += len(part)
+        if self._rotate_req:
+            self._rotate_req = False
+            self._out.append((_ROTATE, [0, 0, 0, 0, 0]))
+        self._send_queued()
+
+    def _send_queued(self) -> None:
+        sock = self._sock
+        out = self._out
+        while out and sock is not None:
+            try:
+                data, counts = out[0]
+                sock.send(data, socket.MSG_DONTWAIT)
+            except IndexError:  # emptied by _child_lost from the status thread
+                return
+            except BlockingIOError:
+                return  # the child is behind: try again next tick
+            except OSError as exc:  # the child is gone
+                self._child_lost(f"recorder process unreachable: {exc.strerror or exc}")
+                return
+            out.popleft()
+            self._out_records -= sum(counts)
+
+    def _child_lost(self, why: str) -> None:
+        self._accepting = False
+        self._error = self._error or why
+        for _, counts in self._out:
+            for i, c in enumerate(counts):
+                self._dropped[i] += c
+        self._out.clear()
+        self._out_records = 0
+
+    # ------------------------------------------------------------------ control
+
+    def start(self) -> "RecorderProcess":
+        """Start the child and wait for its first state.  Never raises: a failure shows as state "error"."""
+        if self._proc is not None:
+            return self
+        parent, child = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "hexapose.replay.recorder_process", str(child.fileno())],
+                pass_fds=(child.fileno(),),
+                stdin=subprocess.DEVNULL,
+                close_fds=True,
+            )
+        except OSError as exc:
+            parent.close()
+            self._error = f"cannot start the recorder process: {exc.strerror or exc}"
+            return self
+        finally:
+            child.close()
+        self._sock = parent
+        init = pickle.dumps(self._kwargs, protocol=pickle.HIGHEST_PROTOCOL)
+        parts = [init[k : k + _MAX_MESSAGE] for k in range(0, len(init), _MAX_MESSAGE)] or [b""]
+        try:
+            for i, part in enumerate(parts):
+                parent.sendall((_INIT_END if i == len(parts) - 1 else _INIT_PART) + part)
+        except OSError as exc:
+            self._child_lost(f"recorder process unreachable: {exc.strerror or exc}")
+            return self
+        deadline = time.monotonic() + START_TIMEOUT
+        while time.monotonic() < deadline and self._error is None:
+            if self._read_states(timeout=0.1) or self._proc.poll() is not None:
+                break
+        with self._lock:
+            self._read_states(0.0)
+        if self._child.get("state") == "recording":
+            self._accepting = True
+        elif self._error is None and self._child.get("error") is None:
+            self._error = "the recorder process did not start in time" if self._proc.poll() is None else f"the recorder process exited with code {self._proc.returncode}"
+        return self
+
+    def rotate(self) -> None:
+        """Start a new file (sent with the next tick's batch).  Safe from a signal handler."""
+        self._rotate_req = True
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Hand over what is queued, let the child finish its file, wait for it.  Never raises."""
+        if self._closed:
+            return
+        self._closed = True
+        self._flush()
+        self._accepting = False
+        proc, sock = self._proc, self._sock
+        if proc is None or sock is None:
+            return
+        deadline = time.monotonic() + timeout
+        try:
+            sock.settimeout(max(0.1, timeout))
+            while self._out:
+                data, counts = self._out.popleft()
+                sock.send(data)
+                self._out_records -= sum(counts)
+            sock.send(_CLOSE)
+        except OSError as exc:
+            self._child_lost(f"recorder process unreachable at close: {exc.strerror or exc}")
+        while time.monotonic() < deadline:
+            with self._lock:
+                self._read_states(timeout=min(0.2, max(0.0, deadline - time.monotonic())))
+            if self._child.get("final") or proc.poll() is not None:
+                break
+        try:
+            proc.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            self._error = self._error or f"the recorder process did not finish within {timeout} s"
+        with self._lock:
+            self._read_states(0.0)
+        sock.close()
+        self._sock = None
+        if not self._child.get("final") and self._error is None:
+            self._error = f"the recorder process exited with code {proc.returncode} before finishing its file"
+
+    def __enter__(self) -> "RecorderProcess":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ state
+
+    def _read_states(self, timeout: float) -> bool:
+        """Take the child's state messages waiting on the socket (the newest wins); True if any."""
+        sock = self._sock
+        if sock is None:
+            return False
+        if timeout > 0:
+            try:
+                ready, _, _ = select.select([sock], [], [], timeout)
+            except (OSError, ValueError):
+                return False
+            if not ready:
+                return False
+        got = False
+        while True:
+            try:
+                data = sock.recv(1 << 18, socket.MSG_DONTWAIT)
+            except OSError:  # nothing waiting (EAGAIN), or the socket is gone
+                break
+            if not data:
+                break  # the child closed its end
+            if data[:1] == _STATE:
+                self._child = json.loads(data[1:])
+                got = True
+        return got
+
+    def state(self) -> dict[str, Any]:
+        """The child's :meth:`Recorder.state` plus what this side dropped or still holds;
+        ``process``: the child's pid, CPU seconds and whether it runs."""
+        with self._lock:
+            self._read_states(0.0)
+            c = dict(self._child)
+        proc = self._proc
+        alive = proc is not None and proc.poll() is None
+        if proc is not None and not alive and not c.get("final") and self._error is None and not self._closed:
+            self._child_lost(f"the recorder process exited with code {proc.returncode}")
+        dropped = list(self._dropped)
+        by_topic = dict(c.get("dropped_by_topic") or {})
+        for t, n in zip(_TOPICS, dropped):
+            if n:
+                by_topic[t] = by_topic.get(t, 0) + n
+        state = c.get("state", "idle")
+        error = self._error or c.get("error")
+        if self._error is not None and not self._closed:
+            state = "error"
+        if self._closed and state not in ("error",):
+            state = "closed" if error is None else "error"
+        return {
+            "state": state,
+            "file": c.get("file"),
+            "files": c.get("files", 0),
+            "written": c.get("written", 0),
+            "dropped": int(c.get("dropped", 0)) + sum(dropped),
+            "dropped_by_topic": by_topic,
+            "queued": int(c.get("queued", 0)) + self._out_records + len(self._batch),
+            "error": error,
+            "process": {"pid": proc.pid if proc is not None else None, "running": alive, "cpu_s": c.get("cpu_s")},
+        }
+
+    @property
+    def files(self) -> list[str]:
+        """Every file the child's recorder has opened, in order."""
+        with self._lock:
+            self._read_states(0.0)
+            return list(self._child.get("files_list") or [])
+
+    @property
+    def child_cpu_s(self) -> float:
+        """CPU seconds (user + system) the child has used, as it last reported."""
+        return float(self._child.get("cpu_s") or 0.0)
+
+
+# --------------------------------------------------------------------------- the child
+
+
+def _child_state(rec: Recorder | None, error: str | None = None, final: bool = False) -> bytes:
+    st: dict[str, Any] = rec.state() if rec is not None else {"state": "error", "error": error}
+    if error and rec is not None:
+        st["error"] = st.get("error") or error
+        st["state"] = "error"
+    st["files_list"] = rec.files if rec is not None else []
+    st["cpu_s"] = time.process_time()
+    st["final"] = final
+    return _STATE + json.dumps(st, default=str).encode()
+
+
+def _feed(rec: Recorder, items: list[tuple[Any, ...]]) -> None:
+    for it in items:
+        kind = it[0]
+        if kind == _RX:
+            rec.frame_in(_Frame(it[2], it[3], it[4], it[5], it[6]), it[1])
+        elif kind == _TX:
+            rec.frame_out(_Frame(it[2], it[3], it[4], it[5], it[6]), it[1])
+        elif kind == _SAMPLE:
+            rec.sample_set(it[1], it[2], it[3])
+        elif kind == _SOLUTION:
+            rec.solution(it[1], it[2])
+        else:
+            rec.diagnostics(it[1], it[2])
+
+
+def child_main(fd: int) -> int:
+    """The child process: read the init message, run a Recorder, feed it until close or EOF."""
+    for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s, signal.SIG_IGN)  # the parent decides when recording ends
+    sock = socket.socket(fileno=fd)
+    rec: Recorder | None = None
+
+    def tell(final: bool = False, error: str | None = None) -> None:
+        try:
+            sock.send(_child_state(rec, error, final), 0 if final else socket.MSG_DONTWAIT)
+        except OSError:
+            pass  # a full socket drops a snapshot; a gone parent needs none
+
+    init = b""
+    while True:
+        data = sock.recv(1 << 18)
+        if not data:
+            return 0
+        init += data[1:]
+        if data[:1] == _INIT_END:
+            break
+    try:
+        kwargs = pickle.loads(init)
+        directory = kwargs.pop("directory")
+        rec = Recorder(directory, **kwargs)
+        rec.start()
+    except Exception as exc:  # noqa: BLE001 - reported to the parent, which keeps running
+        rec = None
+        tell(final=True, error=f"recorder process: {exc}")
+        return 1
+    tell()
+    sock.settimeout(0.1)
+    next_state = time.monotonic() + 0.1
+    try:
+        while True:
+            try:
+                data = sock.recv(1 << 18)
+            except socket.timeout:
+                data = None
+            if data is not None:
+                if not data:
+                    break  # the parent is gone (crashed or killed): finish the file
+                t = data[:1]
+                if t == _BATCH_MARSHAL:
+                    _feed(rec, marshal.loads(data[1:]))
+                elif t == _BATCH_PICKLE:
+                    _feed(rec, pickle.loads(data[1:]))
+                elif t == _ROTATE:
+                    rec.rotate()
+                elif t == _CLOSE:
+                    break
+            now = time.monotonic()
+            if now >= next_state:
+                next_state = now + 0.1
+                tell()
+    finally:
+        rec.close()
+        tell(final=True)
+        sock.close()
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover - run as the child
+    sys.exit(child_main(int(sys.argv[1])))

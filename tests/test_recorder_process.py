@@ -1,0 +1,165 @@
+"""The recorder in a child process: same records as in-process, nothing lost, the caller never waits."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import can
+import pytest
+from mcap.reader import make_reader
+
+from hexapose.daemon.config import config_from_dict
+from hexapose.daemon.run import Daemon
+from hexapose.replay.recorder import Recorder
+from hexapose.replay.recorder_process import RecorderProcess
+from hexapose.solvers.errors import RecordingError
+
+
+def _counts(path: str | Path) -> dict[str, int]:
+    with open(path, "rb") as fh:
+        s = make_reader(fh).get_summary()
+    assert s is not None and s.statistics is not None
+    return {s.channels[c].topic: n for c, n in s.statistics.channel_message_counts.items()}
+
+
+def _frame(k: int) -> can.Message:
+    return can.Message(arbitration_id=0x100 + k % 4, data=bytes((k + i) % 256 for i in range(8)), timestamp=1.7e9 + k * 1e-3)
+
+
+def _feed(rec: object, n: int, start: int = 0) -> None:
+    for k in range(start, start + n):
+        rec.frame_in(_frame(k))  # type: ignore[attr-defined]
+        rec.sample_set(1_700_000_000_000_000_000 + k, k, {"L1": 0.5 + k * 1e-6})  # type: ignore[attr-defined]
+        rec.solution(1_700_000_000_000_000_000 + k, {"tick": k, "valid": True,  # type: ignore[attr-defined]
+                                                     "pose": {"position": [0.0, 0.0, 0.5], "quaternion": [1.0, 0.0, 0.0, 0.0]}})
+
+
+def test_same_records_as_in_process(tmp_path: Path) -> None:
+    rp = RecorderProcess(tmp_path / "p", fsync=False).start()
+    assert rp.state()["state"] == "recording"
+    assert rp.state()["process"]["running"]
+    _feed(rp, 3000)
+    rp.close()
+    st = rp.state()
+    assert st["state"] == "closed" and st["error"] is None and st["dropped"] == 0
+    assert not st["process"]["running"] and rp.child_cpu_s > 0
+    (f,) = rp.files
+    got = _counts(f)
+    ref = Recorder(tmp_path / "t", fsync=False).start()
+    _feed(ref, 3000)
+    ref.close()
+    want = _counts(ref.files[0])
+    for topic in ("/can/rx", "/hexapose/sample_set", "/hexapose/solution", "/hexapose/platform_tf"):
+        assert got[topic] == want[topic] == 3000
+    # the records themselves are the same bytes as the in-process recorder writes
+    def first(path: str, topic: str) -> bytes:
+        with open(path, "rb") as fh:
+            for _, ch, msg in make_reader(fh).iter_messages(topics=[topic]):
+                return msg.data
+        raise AssertionError(topic)
+
+    assert first(f, "/can/rx") == first(ref.files[0], "/can/rx")
+    assert first(f, "/hexapose/solution") == first(ref.files[0], "/hexapose/solution")
+
+
+def test_rotate_starts_a_new_file(tmp_path: Path) -> None:
+    rp = RecorderProcess(tmp_path, fsync=False).start()
+    _feed(rp, 100)
+    time.sleep(0.3)  # let the child write them before the rotation request
+    rp.rotate()
+    _feed(rp, 100, start=100)
+    rp.close()
+    assert len(rp.files) == 2
+    total = sum(_counts(f).get("/hexapose/solution", 0) for f in rp.files)
+    assert total == 200
+
+
+def test_validation_happens_in_the_caller(tmp_path: Path) -> None:
+    with pytest.raises(RecordingError, match="compression"):
+        RecorderProcess(tmp_path, compression="bogus")
+
+
+def test_unwritable_directory_is_an_error_state_not_an_exception(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    rp = RecorderProcess(blocker / "logs", fsync=False).start()
+    st = rp.state()
+    assert st["state"] == "error" and st["error"]
+    _feed(rp, 10)  # never raises; counted as dropped
+    assert rp.state()["dropped"] == 30
+    rp.close()
+    assert rp.state()["state"] == "error"
+
+
+def test_stalled_child_never_blocks_the_caller_and_drops_are_counted(tmp_path: Path) -> None:
+    rp = RecorderProcess(tmp_path, fsync=False, queue_size=2000).start()
+    pid = rp.state()["process"]["pid"]
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        _feed(rp, 20_000)  # 60,000 records: far more than the socket and the queue hold
+        st = rp.state()
+        assert st["dropped"] > 0
+        assert st["dropped_by_topic"]["/hexapose/solution"] > 0
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    rp.close()
+    st = rp.state()
+    assert st["state"] == "closed"
+    c = _counts(rp.files[0])
+    # every record is either in the file or counted as dropped
+    assert c["/can/rx"] + c["/hexapose/sample_set"] + c["/hexapose/solution"] + st["dropped"] == 60_000
+
+
+def test_child_killed_shows_as_error_and_later_records_count_as_dropped(tmp_path: Path) -> None:
+    rp = RecorderProcess(tmp_path, fsync=False).start()
+    _feed(rp, 10)
+    pid = rp.state()["process"]["pid"]
+    os.kill(pid, signal.SIGKILL)
+    rp._proc.wait(5)  # type: ignore[union-attr]
+    st = rp.state()
+    assert st["state"] == "error" and "exited" in st["error"]
+    _feed(rp, 10)
+    assert rp.state()["dropped"] >= 30
+    rp.close()  # never raises
+
+
+def test_daemon_killed_loses_nothing_the_child_received(tmp_path: Path) -> None:
+    """SIGKILL of the recording process: the child finishes the file with every record handed over."""
+    script = textwrap.dedent(
+        f"""
+        import os, signal, time, can
+        from hexapose.replay.recorder_process import RecorderProcess
+        rp = RecorderProcess({str(tmp_path)!r}, fsync=False).start()
+        for k in range(5000):
+            rp.frame_in(can.Message(arbitration_id=0x100, data=bytes(8), timestamp=1.7e9 + k * 1e-3))
+            rp.solution(1_700_000_000_000_000_000 + k, {{"tick": k}})
+        while rp.state()["queued"] and rp._out:
+            rp._flush(); time.sleep(0.01)
+        print(rp.state()["process"]["pid"], flush=True)
+        os.kill(os.getpid(), signal.SIGKILL)
+        """
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    child = int(proc.stdout.split()[0])
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and Path(f"/proc/{child}").exists():
+        time.sleep(0.05)
+    assert not Path(f"/proc/{child}").exists(), "the child must exit once its parent is gone"
+    (f,) = list(tmp_path.glob("hexapose-*.mcap"))
+    c = _counts(f)  # an indexed, finished file: no recovery needed
+    assert c["/can/rx"] == 5000 and c["/hexapose/solution"] == 5000
+
+
+def test_daemon_uses_the_child_process_unless_configured_off(tmp_path: Path) -> None:
+    base = {"bus": {"interface": "virtual", "channel": "rp-test"}, "geometry": {"example": "general-6-6"}, "status": {"enabled": False}}
+    on = Daemon(config_from_dict({**base, "recording": {"directory": str(tmp_path)}}, source="<t>"))
+    off = Daemon(config_from_dict({**base, "recording": {"directory": str(tmp_path), "process": False}}, source="<t>"))
+    assert isinstance(on.recorder, RecorderProcess)
+    assert isinstance(off.recorder, Recorder)
