@@ -439,10 +439,14 @@ class Simulator:
         names += [f"L{p.number}" for p in geometry.passive_legs]
         return names
 
+    def _chunk_covers(self, k: int) -> bool:
+        """Whether sample k's readings are already computed."""
+        return self._chunk is not None and self._chunk[0] <= k < self._chunk[0] + max(1, int(self.rate_hz // 10))
+
     def _readings(self, k: int) -> tuple[Array, Array, dict[str, float]]:
-        """Pose and noisy readings of sample k (computed in vectorised chunks)."""
+        """Pose and noisy readings of sample k (computed in vectorised chunks of rate/10 samples)."""
         chunk_n = max(1, int(self.rate_hz // 10))
-        if self._chunk is None or not (self._chunk[0] <= k < self._chunk[0] + chunk_n):
+        if not self._chunk_covers(k):
             k0 = k
             t = (k0 + np.arange(chunk_n)) * self.period
             pos, quat = self.trajectory.poses(t)
@@ -629,6 +633,14 @@ class Simulator:
                         heapq.heappush(events, (next_sample + delay, seq, m))
                         seq += 1
                 k += 1
+                if self.realtime and not events and (n_total is None or k < n_total) and not self._chunk_covers(k):
+                    # The next chunk of readings (numpy, ~0.3-0.6 ms holding the GIL) is computed
+                    # half a period after this sample's frames, when a daemon sharing the process
+                    # (demo, bench) has finished its tick, not when its next frame wakes it.
+                    wait = next_sample + 0.5 * self.period - self.clock()
+                    if wait > 0:
+                        self.sleep(wait)
+                    self._readings(k)
         finally:
             self.stats.elapsed_s = self.clock() - t0
             self._close_truth()

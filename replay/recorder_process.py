@@ -14,15 +14,17 @@ of the ticks miss their deadline.  In a child the writer runs on the other core
 and the loop thread only pays for handing the records over.
 
 Caller side (the loop thread): each call appends a tuple of plain values to a
-list (no syscall, no lock).  :meth:`~RecorderProcess.solution` (once per tick)
-and :meth:`~RecorderProcess.diagnostics` send that batch as one ``marshal``-ed
-message on a non-blocking ``AF_UNIX``/``SOCK_SEQPACKET`` socket (messages
+list (no syscall, no lock).  :meth:`~RecorderProcess.solution` (once per tick,
+at most every ``SEND_EVERY_S``) and :meth:`~RecorderProcess.diagnostics` send that
+batch as one ``marshal``-ed message on a non-blocking ``AF_UNIX``/``SOCK_SEQPACKET`` socket (messages
 arrive whole and in order; a full socket refuses a whole message, never half
 of one).  A refused message waits in an outgoing queue bounded by
 ``queue_size`` records; past that, records are dropped and counted per topic,
 as the in-process recorder does with its full queue.  The loop never waits.
 
-Child side: reads the batches, feeds its Recorder (whose own bounded queue and
+Child side: polls the socket every ``CHILD_POLL_S`` (it never sleeps in ``recv``:
+a send to a process blocked on the socket wakes it inside the sender's syscall,
+which cost the loop thread ~90 us per tick), reads the batches, feeds its Recorder (whose own bounded queue and
 writer thread work as in-process), and sends its :meth:`Recorder.state` back
 (JSON, about every 0.1 s, and a final one).  It ignores SIGINT, SIGTERM and
 SIGHUP: the parent decides (``rotate``, ``close``).  On end of file (the daemon
@@ -67,6 +69,12 @@ _MAX_MESSAGE = 48 * 1024
 """Bytes per socket message: well below the kernel's default socket buffer (~208 KiB)."""
 _BATCH_ITEMS = 256
 """Records per batch message at most (a batch of CAN FD frames stays below _MAX_MESSAGE)."""
+SEND_EVERY_S = 0.005
+"""s: the caller sends its batch at most this often (one syscall per ~5 ticks at 1 kHz)."""
+CHILD_POLL_S = 0.005
+"""s: the child reads the socket this often (it never blocks on it; see child_main)."""
+CHILD_NICE = 10
+"""Niceness the child adds to its own: on a busy core the writer yields to the control loop."""
 START_TIMEOUT = 20.0
 """s: how long start() waits for the child's first state (interpreter start-up and imports)."""
 
@@ -130,6 +138,7 @@ class RecorderProcess:
         self._dropped = [0, 0, 0, 0, 0]
         self._accepting = False
         self._rotate_req = False
+        self._next_send = 0.0
         self._sock: socket.socket | None = None
         self._proc: subprocess.Popen[bytes] | None = None
         self._lock = threading.Lock()  # state reads (status thread and loop thread)
@@ -165,7 +174,10 @@ class RecorderProcess:
         """Record one tick's decision, then hand the tick's records to the child."""
         if self._accepting:
             self._batch.append((_SOLUTION, t_ns, record))
-            self._flush()
+            now = time.monotonic()
+            if now >= self._next_send or len(self._batch) >= _BATCH_ITEMS or self._rotate_req:
+                self._next_send = now + SEND_EVERY_S
+                self._flush()
         else:
             self._dropped[_SOLUTION] += 1
 
@@ -178,6 +190,14 @@ class RecorderProcess:
             self._flush()
         else:
             self._dropped[_DIAG] += 1
+
+    def flush(self) -> None:
+        """Hand what is batched to the child now (what the socket refuses stays queued).  Never waits."""
+        self._flush()
+
+    def pending(self) -> int:
+        """Records this side still holds (batched or refused by a full socket)."""
+        return self._out_records + len(self._batch)
 
     def _flush(self) -> None:
         """Queue the batch as messages and send what the socket takes now (never waits)."""
@@ -421,6 +441,10 @@ def child_main(fd: int) -> int:
     """The child process: read the init message, run a Recorder, feed it until close or EOF."""
     for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(s, signal.SIG_IGN)  # the parent decides when recording ends
+    try:
+        os.nice(CHILD_NICE)
+    except OSError:
+        pass
     sock = socket.socket(fileno=fd)
     rec: Recorder | None = None
 
@@ -448,14 +472,17 @@ def child_main(fd: int) -> int:
         tell(final=True, error=f"recorder process: {exc}")
         return 1
     tell()
-    sock.settimeout(0.1)
+    # Poll instead of blocking in recv: a send to a process blocked on the socket wakes it
+    # inside the sender's syscall (measured ~90 us of the loop thread per tick on 2 cores).
+    sock.setblocking(False)
     next_state = time.monotonic() + 0.1
     try:
         while True:
             try:
                 data = sock.recv(1 << 18)
-            except socket.timeout:
+            except BlockingIOError:
                 data = None
+                time.sleep(CHILD_POLL_S)
             if data is not None:
                 if not data:
                     break  # the parent is gone (crashed or killed): finish the file

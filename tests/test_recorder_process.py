@@ -139,8 +139,10 @@ def test_daemon_killed_loses_nothing_the_child_received(tmp_path: Path) -> None:
         for k in range(5000):
             rp.frame_in(can.Message(arbitration_id=0x100, data=bytes(8), timestamp=1.7e9 + k * 1e-3))
             rp.solution(1_700_000_000_000_000_000 + k, {{"tick": k}})
-        while rp.state()["queued"] and rp._out:
-            rp._flush(); time.sleep(0.01)
+        rp.flush()
+        while rp.pending():
+            time.sleep(0.01); rp.flush()
+        # every record is now in the socket or already in the child: SIGKILL must lose none
         print(rp.state()["process"]["pid"], flush=True)
         os.kill(os.getpid(), signal.SIGKILL)
         """
