@@ -162,6 +162,12 @@ class Consts:
         self.wE = 1.0 / s.encoder_sigma
         # characteristic length of the platform (m): converts rotation to displacement
         self.ell = max(1e-3, sum(math.sqrt(x * x + y * y + z * z) for x, y, z in self.b) / 6.0)
+        # The same joints and axes as flat tuples, unpacked in one step by the hot loops.
+        self.legc: list[tuple[float, ...]] = [a + b for a, b in zip(self.a, self.b)]  # (ax, ay, az, bx, by, bz)
+        self.pasc: list[tuple[float, ...]] = [a + b for a, b in zip(self.ap, self.bp)]
+        self.axc: list[tuple[float, ...]] = [u + v + w for u, v, w in zip(self.u, self.v, self.w)]  # (u, v, w)
+        self.lenc = self.legc + self.pasc  # every length sensor, in Obs order
+        self.lenw = [self.wL] * 6 + [self.wP] * len(self.pasc)  # and its weight 1/sigma
         self.pairs: dict[tuple[int, int], Any] = {}
         self.passive: Any = None  # built lazily by methods.passive_consts
         self.extra: dict[Any, Any] = {}  # small per-geometry caches (gate plans, method resolution)
@@ -186,7 +192,7 @@ def consts(g: Geometry) -> Consts:
 class Obs:
     """One measurement as flat float lists (see module docstring for the order)."""
 
-    __slots__ = ("L", "P", "enc", "names", "n", "has_t1", "has_t2", "key")
+    __slots__ = ("L", "P", "enc", "names", "n", "has_t1", "has_t2", "key", "encl")
 
     def __init__(self, m: Measurement, n_passive: int):
         self.L = m.lengths
@@ -209,14 +215,15 @@ class Obs:
                     names.append(f"t1_{i + 1}")
                     if has_t2[i]:
                         names.append(f"t2_{i + 1}")
-            layout = (has_t1, has_t2, names)
+            encl = tuple((i, has_t2[i]) for i in range(6) if has_t1[i])
+            layout = (has_t1, has_t2, names, encl, len(names))
             _LAYOUTS[key] = layout
-        self.has_t1, self.has_t2, self.names = layout
-        self.n = len(self.names)
+        self.has_t1, self.has_t2, self.names, self.encl, self.n = layout
 
 
-_LAYOUTS: dict[int, tuple[list[bool], list[bool], list[str]]] = {}
-"""Names and presence flags per sensor pattern (at most 3 * 4^6 patterns; shared, read-only)."""
+_LAYOUTS: dict[int, tuple[list[bool], list[bool], list[str], tuple[tuple[int, bool], ...], int]] = {}
+"""Per sensor pattern: presence flags, names, the encoder legs in Obs order as (leg index, has t2),
+and the number of measurements (at most 3 * 4^6 patterns; shared, read-only)."""
 
 
 def leg_point(C: Consts, i: int, rho: float, t1: float, t2: float) -> Vec:
@@ -242,36 +249,36 @@ def residuals(C: Consts, o: Obs, p: Vec, R: Mat) -> list[float]:
     wL = C.wL
     out: list[float] = []
     ds: list[Vec] = []
-    L = o.L
-    for i in range(6):
-        bx, by, bz = C.b[i]
-        ax, ay, az = C.a[i]
+    sqrt = math.sqrt
+    for (ax, ay, az, bx, by, bz), Li in zip(C.legc, o.L):
         dx = px + r00 * bx + r01 * by + r02 * bz - ax
         dy = py + r10 * bx + r11 * by + r12 * bz - ay
         dz = pz + r20 * bx + r21 * by + r22 * bz - az
         ds.append((dx, dy, dz))
-        out.append((L[i] - math.sqrt(dx * dx + dy * dy + dz * dz)) * wL)
-    wP = C.wP
-    for k, Lk in enumerate(o.P):
-        bx, by, bz = C.bp[k]
-        ax, ay, az = C.ap[k]
-        dx = px + r00 * bx + r01 * by + r02 * bz - ax
-        dy = py + r10 * bx + r11 * by + r12 * bz - ay
-        dz = pz + r20 * bx + r21 * by + r22 * bz - az
-        out.append((Lk - math.sqrt(dx * dx + dy * dy + dz * dz)) * wP)
+        out.append((Li - sqrt(dx * dx + dy * dy + dz * dz)) * wL)
+    if o.P:
+        wP = C.wP
+        for (ax, ay, az, bx, by, bz), Lk in zip(C.pasc, o.P):
+            dx = px + r00 * bx + r01 * by + r02 * bz - ax
+            dy = py + r10 * bx + r11 * by + r12 * bz - ay
+            dz = pz + r20 * bx + r21 * by + r22 * bz - az
+            out.append((Lk - sqrt(dx * dx + dy * dy + dz * dz)) * wP)
     wE = C.wE
-    for i in range(6):
-        e = o.enc[i]
-        if e is None:
-            continue
+    atan2 = math.atan2
+    enc = o.enc
+    for i, has2 in o.encl:
+        e = enc[i]
         dx, dy, dz = ds[i]
-        u, v, w = C.u[i], C.v[i], C.w[i]
-        X = dx * w[0] + dy * w[1] + dz * w[2]
-        Y = -(dx * v[0] + dy * v[1] + dz * v[2])
-        out.append(wrap(e[0] - math.atan2(Y, X)) * wE)
-        if e[1] is not None:
-            s = dx * u[0] + dy * u[1] + dz * u[2]
-            out.append((e[1] - math.atan2(s, math.sqrt(X * X + Y * Y))) * wE)
+        u0, u1, u2, v0, v1, v2, w0, w1, w2 = C.axc[i]
+        X = dx * w0 + dy * w1 + dz * w2
+        Y = -(dx * v0 + dy * v1 + dz * v2)
+        a = e[0] - atan2(Y, X)  # type: ignore[index]
+        if not -math.pi < a <= math.pi:
+            a = wrap(a)
+        out.append(a * wE)
+        if has2:
+            s = dx * u0 + dy * u1 + dz * u2
+            out.append((e[1] - atan2(s, sqrt(X * X + Y * Y))) * wE)  # type: ignore[index,operator]
     return out
 
 
@@ -540,3 +547,197 @@ def residuals_of(C: Consts, o: Obs, p: Vec, R: Mat, items: Sequence[tuple[int, i
             w = C.wE
         out.append((col, r, r * w, w))
     return out
+
+
+# --------------------------------------------------------------------------- fused Gauss-Newton step
+
+
+def gauss_newton_step(C: Consts, o: Obs, p: Vec, R: Mat) -> tuple[list[float], float, list[float] | None, float]:
+    """One weighted Gauss-Newton step at (p, R): (res, |res|^2, dx or None, g.dx).
+
+    The same numbers as :func:`linearise`, :func:`normal_equations` and
+    :func:`solve_normal` in sequence (same operations in the same order, so
+    bit-identical), but the Jacobian rows are accumulated into J^T J and J^T r
+    as they are formed instead of being stored: the per-tick hot path needs
+    only the step.  res: weighted residuals in Obs order; dx = (dp m, dtheta
+    rad) or None when the normal matrix is singular; g.dx (g = J^T r) gives the
+    linearised cost after the step, |res|^2 - g.dx.
+    """
+    px, py, pz = p
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+    sqrt = math.sqrt
+    n00 = n01 = n02 = n03 = n04 = n05 = 0.0
+    n11 = n12 = n13 = n14 = n15 = 0.0
+    n22 = n23 = n24 = n25 = 0.0
+    n33 = n34 = n35 = 0.0
+    n44 = n45 = 0.0
+    n55 = 0.0
+    g0 = g1 = g2 = g3 = g4 = g5 = 0.0
+    rr = 0.0
+    res: list[float] = []
+    legs: list[tuple[float, ...]] = []
+    # actuated lengths, then passive lengths: row = w (n, q x n), n the unit leg direction
+    for (ax, ay, az, bx, by, bz), w, Lm in zip(C.lenc, C.lenw, o.L + o.P if o.P else o.L):
+        qx = r00 * bx + r01 * by + r02 * bz
+        qy = r10 * bx + r11 * by + r12 * bz
+        qz = r20 * bx + r21 * by + r22 * bz
+        dx = px + qx - ax
+        dy = py + qy - ay
+        dz = pz + qz - az
+        rho = sqrt(dx * dx + dy * dy + dz * dz)
+        legs.append((dx, dy, dz, qx, qy, qz, rho))
+        r = (Lm - rho) * w
+        res.append(r)
+        k = w / rho
+        j0, j1, j2 = dx * k, dy * k, dz * k
+        j3, j4, j5 = qy * j2 - qz * j1, qz * j0 - qx * j2, qx * j1 - qy * j0
+        n00 += j0 * j0; n01 += j0 * j1; n02 += j0 * j2; n03 += j0 * j3; n04 += j0 * j4; n05 += j0 * j5
+        n11 += j1 * j1; n12 += j1 * j2; n13 += j1 * j3; n14 += j1 * j4; n15 += j1 * j5
+        n22 += j2 * j2; n23 += j2 * j3; n24 += j2 * j4; n25 += j2 * j5
+        n33 += j3 * j3; n34 += j3 * j4; n35 += j3 * j5
+        n44 += j4 * j4; n45 += j4 * j5
+        n55 += j5 * j5
+        g0 += j0 * r; g1 += j1 * r; g2 += j2 * r; g3 += j3 * r; g4 += j4 * r; g5 += j5 * r  # fmt: skip
+        rr += r * r
+    # encoders: rows of t1 (and t2) of each instrumented leg, as in linearise
+    wE = C.wE
+    atan2 = math.atan2
+    enc = o.enc
+    for i, has2 in o.encl:
+        e = enc[i]
+        dx, dy, dz, qx, qy, qz, rho = legs[i]
+        u0, u1, u2, v0, v1, v2, w0, w1, w2 = C.axc[i]
+        X = dx * w0 + dy * w1 + dz * w2
+        Y = -(dx * v0 + dy * v1 + dz * v2)
+        hh = X * X + Y * Y
+        if hh < 1e-300:
+            hh = 1e-300
+        a = e[0] - atan2(Y, X)  # type: ignore[index]
+        if not -math.pi < a <= math.pi:
+            a = wrap(a)
+        r = a * wE
+        k = -wE / hh
+        j0 = k * (X * v0 + Y * w0)
+        j1 = k * (X * v1 + Y * w1)
+        j2 = k * (X * v2 + Y * w2)
+        nrow = 2 if has2 else 1
+        while True:
+            res.append(r)
+            j3, j4, j5 = qy * j2 - qz * j1, qz * j0 - qx * j2, qx * j1 - qy * j0
+            n00 += j0 * j0; n01 += j0 * j1; n02 += j0 * j2; n03 += j0 * j3; n04 += j0 * j4; n05 += j0 * j5
+            n11 += j1 * j1; n12 += j1 * j2; n13 += j1 * j3; n14 += j1 * j4; n15 += j1 * j5
+            n22 += j2 * j2; n23 += j2 * j3; n24 += j2 * j4; n25 += j2 * j5
+            n33 += j3 * j3; n34 += j3 * j4; n35 += j3 * j5
+            n44 += j4 * j4; n45 += j4 * j5
+            n55 += j5 * j5
+            g0 += j0 * r; g1 += j1 * r; g2 += j2 * r; g3 += j3 * r; g4 += j4 * r; g5 += j5 * r  # fmt: skip
+            rr += r * r
+            nrow -= 1
+            if not nrow:
+                break
+            # the t2 row of the same leg: dt2/dd = (h u - (s/h) d_perp) / rho^2, d_perp = d - s u
+            s = dx * u0 + dy * u1 + dz * u2
+            h = sqrt(hh)
+            r = (e[1] - atan2(s, h)) * wE  # type: ignore[index,operator]
+            k1 = wE * h / (rho * rho)
+            k2 = wE * s / (h * rho * rho)
+            j0 = k1 * u0 - k2 * (dx - s * u0)
+            j1 = k1 * u1 - k2 * (dy - s * u1)
+            j2 = k1 * u2 - k2 * (dz - s * u2)
+    # solve_normal, unrolled (the same operations as _chol_solve6)
+    tol = 1e-14 * max(n00, n11, n22, n33, n44, n55)
+    if n00 <= tol:
+        return res, rr, None, 0.0
+    l00 = sqrt(n00)
+    i0 = 1.0 / l00
+    l10 = n01 * i0
+    l20 = n02 * i0
+    l30 = n03 * i0
+    l40 = n04 * i0
+    l50 = n05 * i0
+    t = n11 - l10 * l10
+    if t <= tol:
+        return res, rr, None, 0.0
+    l11 = sqrt(t)
+    i1 = 1.0 / l11
+    l21 = (n12 - l20 * l10) * i1
+    l31 = (n13 - l30 * l10) * i1
+    l41 = (n14 - l40 * l10) * i1
+    l51 = (n15 - l50 * l10) * i1
+    t = n22 - l20 * l20 - l21 * l21
+    if t <= tol:
+        return res, rr, None, 0.0
+    l22 = sqrt(t)
+    i2 = 1.0 / l22
+    l32 = (n23 - l30 * l20 - l31 * l21) * i2
+    l42 = (n24 - l40 * l20 - l41 * l21) * i2
+    l52 = (n25 - l50 * l20 - l51 * l21) * i2
+    t = n33 - l30 * l30 - l31 * l31 - l32 * l32
+    if t <= tol:
+        return res, rr, None, 0.0
+    l33 = sqrt(t)
+    i3 = 1.0 / l33
+    l43 = (n34 - l40 * l30 - l41 * l31 - l42 * l32) * i3
+    l53 = (n35 - l50 * l30 - l51 * l31 - l52 * l32) * i3
+    t = n44 - l40 * l40 - l41 * l41 - l42 * l42 - l43 * l43
+    if t <= tol:
+        return res, rr, None, 0.0
+    l44 = sqrt(t)
+    i4 = 1.0 / l44
+    l54 = (n45 - l50 * l40 - l51 * l41 - l52 * l42 - l53 * l43) * i4
+    t = n55 - l50 * l50 - l51 * l51 - l52 * l52 - l53 * l53 - l54 * l54
+    if t <= tol:
+        return res, rr, None, 0.0
+    i5 = 1.0 / sqrt(t)
+    y0 = g0 * i0
+    y1 = (g1 - l10 * y0) * i1
+    y2 = (g2 - l20 * y0 - l21 * y1) * i2
+    y3 = (g3 - l30 * y0 - l31 * y1 - l32 * y2) * i3
+    y4 = (g4 - l40 * y0 - l41 * y1 - l42 * y2 - l43 * y3) * i4
+    y5 = (g5 - l50 * y0 - l51 * y1 - l52 * y2 - l53 * y3 - l54 * y4) * i5
+    x5 = y5 * i5
+    x4 = (y4 - l54 * x5) * i4
+    x3 = (y3 - l43 * x4 - l53 * x5) * i3
+    x2 = (y2 - l32 * x3 - l42 * x4 - l52 * x5) * i2
+    x1 = (y1 - l21 * x2 - l31 * x3 - l41 * x4 - l51 * x5) * i1
+    x0 = (y0 - l10 * x1 - l20 * x2 - l30 * x3 - l40 * x4 - l50 * x5) * i0
+    return res, rr, [x0, x1, x2, x3, x4, x5], g0 * x0 + g1 * x1 + g2 * x2 + g3 * x3 + g4 * x4 + g5 * x5
+
+
+def gate_residuals(C: Consts, o: Obs, p: Vec, R: Mat, items: Sequence[tuple[int, int, int]], lim_l: float, lim_e: float) -> list[float] | None:
+    """The selected measurements' misfit at (p, R) against per-kind limits (the candidate gate).
+
+    items as in :func:`residuals_of`; lim_l (m) applies to lengths (kinds 0
+    and 1), lim_e (rad) to encoders.  Returns None when every residual is
+    within its limit, else the weighted residuals of the items (from
+    residuals_of) in a vector of all o.n measurements, zeros elsewhere.
+    """
+    px, py, pz = p
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+    sqrt = math.sqrt
+    for col, kind, i in items:
+        ax, ay, az, bx, by, bz = C.pasc[i] if kind == 1 else C.legc[i]
+        dx = px + r00 * bx + r01 * by + r02 * bz - ax
+        dy = py + r10 * bx + r11 * by + r12 * bz - ay
+        dz = pz + r20 * bx + r21 * by + r22 * bz - az
+        if kind == 0:
+            far = abs(o.L[i] - sqrt(dx * dx + dy * dy + dz * dz)) > lim_l
+        elif kind == 1:
+            far = abs(o.P[i] - sqrt(dx * dx + dy * dy + dz * dz)) > lim_l
+        else:
+            u0, u1, u2, v0, v1, v2, w0, w1, w2 = C.axc[i]
+            X = dx * w0 + dy * w1 + dz * w2
+            Y = -(dx * v0 + dy * v1 + dz * v2)
+            e = o.enc[i]
+            if kind == 2:
+                r = wrap(e[0] - math.atan2(Y, X))  # type: ignore[index]
+            else:
+                r = e[1] - math.atan2(dx * u0 + dy * u1 + dz * u2, sqrt(X * X + Y * Y))  # type: ignore[index,operator]
+            far = abs(r) > lim_e
+        if far:
+            # past the gate: the raw score wants every item's residual
+            out = [0.0] * o.n
+            for col2, _, rw, _ in residuals_of(C, o, p, R, items):
+                out[col2] = rw
+            return out
+    return None

@@ -80,6 +80,10 @@ def _perp_frame(e: Vec) -> tuple[Vec, Vec]:
     return g, h
 
 
+_T2_LIMIT = math.pi / 2 - T2_SINGULAR
+"""rad: the largest |t2| that is not at the U-joint singularity (see check_encoder)."""
+
+
 def check_encoder(o: Obs, i: int, need_t2: bool) -> str | None:
     """Reason string when leg i's encoders are missing or at the U-joint singularity."""
     e = o.enc[i]
@@ -116,6 +120,10 @@ class PairConsts:
             al, be, ga = _dot(q, f), _dot(q, g), _dot(q, h)
             d2 = be * be + ga * ga
             self.others.append((k, al, be, ga, d2, math.atan2(ga, be)))
+        # the same with the base joint a_k appended, for the single solve's loop
+        self.others_a = [t + C.a[t[0]] for t in self.others]
+        # four_angles' `used` set per root leg k (built once: it is the same set every tick)
+        self.used: dict[int, frozenset[str]] = {}
 
 
 def pair_consts(C: Consts, i: int, j: int) -> PairConsts:
@@ -135,24 +143,27 @@ def _roots_about_axis(C: Consts, o: Obs, pc: PairConsts, Bi: Vec, Bj: Vec) -> Cl
     Dm = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
     if Dm < SHARED_JOINT_TOL:
         return ClosedForm(status=Status.DEGENERATE, message="B_i and B_j coincide: the rotation axis B_iB_j is undefined")
-    e = (e0 / Dm, e1 / Dm, e2 / Dm)
-    g, h = _perp_frame(e)
-    M = ((Bi[0] + Bj[0]) / 2, (Bi[1] + Bj[1]) / 2, (Bi[2] + Bj[2]) / 2)
+    e0, e1, e2 = e = (e0 / Dm, e1 / Dm, e2 / Dm)
+    (g0, g1, g2), (h0, h1, h2) = _perp_frame(e)
+    M0 = (Bi[0] + Bj[0]) / 2
+    M1 = (Bi[1] + Bj[1]) / 2
+    M2 = (Bi[2] + Bj[2]) / 2
     best = None
     best_q = -1.0
     worst_ratio = 0.0
     worst_leg = -1
-    for k, al, be, ga, d2, chi in pc.others:
+    L = o.L
+    sqrt = math.sqrt
+    for k, al, be, ga, d2, chi, ax, ay, az in pc.others_a:
         if d2 < 1e-12:
             continue  # b_k on the line B_iB_j: no information on phi
-        a = C.a[k]
-        c0x = M[0] + al * e[0] - a[0]
-        c0y = M[1] + al * e[1] - a[1]
-        c0z = M[2] + al * e[2] - a[2]
-        G = c0x * g[0] + c0y * g[1] + c0z * g[2]
-        H = c0x * h[0] + c0y * h[1] + c0z * h[2]
-        A = 2.0 * math.sqrt((G * G + H * H) * d2)
-        rho = o.L[k]
+        c0x = M0 + al * e0 - ax
+        c0y = M1 + al * e1 - ay
+        c0z = M2 + al * e2 - az
+        G = c0x * g0 + c0y * g1 + c0z * g2
+        H = c0x * h0 + c0y * h1 + c0z * h2
+        A = 2.0 * sqrt((G * G + H * H) * d2)
+        rho = L[k]
         c = rho * rho - (c0x * c0x + c0y * c0y + c0z * c0z) - d2
         if A <= 0.0:
             continue
@@ -164,33 +175,37 @@ def _roots_about_axis(C: Consts, o: Obs, pc: PairConsts, Bi: Vec, Bj: Vec) -> Cl
         quality = (1.0 - ratio * ratio) * A * A / (rho * rho)
         if quality > best_q:
             best_q = quality
-            best = (k, math.atan2(H, G) - chi, ratio)
+            best = (k, G, H, chi, ratio)
     if best is None:
         if worst_ratio > 1.0 + ROOT_SLACK:
             return ClosedForm(status=Status.NO_SOLUTION, message=f"no rotation about B_iB_j fits: leg {worst_leg + 1} length cannot be reached (|c|/sqrt(a^2+b^2) = {worst_ratio:.6g})")
         return ClosedForm(status=Status.DEGENERATE, message="every other leg is tangent (double root): the rotation about B_iB_j is ill-conditioned")
-    k, base, ratio = best
+    k, G, H, chi, ratio = best
+    base = math.atan2(H, G) - chi
     s = math.sqrt(max(0.0, 1.0 - ratio * ratio))
     cond = 1.0 / s if s > 0 else math.inf
     if cond > ROOT_COND_LIMIT:
         return ClosedForm(status=Status.DEGENERATE, message=f"the two roots about B_iB_j coincide (condition {cond:.3g})", condition=cond)
     half = math.acos(ratio)
-    f_, gp, hp = pc.f, pc.g, pc.h
-    m = pc.m
+    f0, f1, f2 = pc.f
+    p0, p1, p2 = pc.g
+    q0, q1, q2 = pc.h
+    m0, m1, m2 = pc.m
     cands = []
     for phi in (base + half, base - half):
         cp, sp = math.cos(phi), math.sin(phi)
-        E2 = (cp * g[0] + sp * h[0], cp * g[1] + sp * h[1], cp * g[2] + sp * h[2])
-        E3 = (-sp * g[0] + cp * h[0], -sp * g[1] + cp * h[1], -sp * g[2] + cp * h[2])
+        # R = e f^T + E2 g'^T + E3 h'^T, E2 = cp g + sp h, E3 = -sp g + cp h
+        a0, a1, a2 = cp * g0 + sp * h0, cp * g1 + sp * h1, cp * g2 + sp * h2
+        b0, b1, b2 = -sp * g0 + cp * h0, -sp * g1 + cp * h1, -sp * g2 + cp * h2
         R = (
-            e[0] * f_[0] + E2[0] * gp[0] + E3[0] * hp[0], e[0] * f_[1] + E2[0] * gp[1] + E3[0] * hp[1], e[0] * f_[2] + E2[0] * gp[2] + E3[0] * hp[2],
-            e[1] * f_[0] + E2[1] * gp[0] + E3[1] * hp[0], e[1] * f_[1] + E2[1] * gp[1] + E3[1] * hp[1], e[1] * f_[2] + E2[1] * gp[2] + E3[1] * hp[2],
-            e[2] * f_[0] + E2[2] * gp[0] + E3[2] * hp[0], e[2] * f_[1] + E2[2] * gp[1] + E3[2] * hp[1], e[2] * f_[2] + E2[2] * gp[2] + E3[2] * hp[2],
+            e0 * f0 + a0 * p0 + b0 * q0, e0 * f1 + a0 * p1 + b0 * q1, e0 * f2 + a0 * p2 + b0 * q2,
+            e1 * f0 + a1 * p0 + b1 * q0, e1 * f1 + a1 * p1 + b1 * q1, e1 * f2 + a1 * p2 + b1 * q2,
+            e2 * f0 + a2 * p0 + b2 * q0, e2 * f1 + a2 * p1 + b2 * q1, e2 * f2 + a2 * p2 + b2 * q2,
         )  # fmt: skip
         p = (
-            M[0] - (R[0] * m[0] + R[1] * m[1] + R[2] * m[2]),
-            M[1] - (R[3] * m[0] + R[4] * m[1] + R[5] * m[2]),
-            M[2] - (R[6] * m[0] + R[7] * m[1] + R[8] * m[2]),
+            M0 - (R[0] * m0 + R[1] * m1 + R[2] * m2),
+            M1 - (R[3] * m0 + R[4] * m1 + R[5] * m2),
+            M2 - (R[6] * m0 + R[7] * m1 + R[8] * m2),
         )
         cands.append((p, R))
     return cands, k, cond
@@ -205,21 +220,25 @@ def four_angles(C: Consts, o: Obs, i: int, j: int) -> ClosedForm:
     pick between them (scored by the caller).  condition = 1/sin(half the angle
     between the two roots) (large = near a double root).
     """
-    for leg in (i, j):
-        why = check_encoder(o, leg, True)
-        if why:
-            return ClosedForm(status=Status.DEGENERATE if "singular" in why else Status.NO_SOLUTION, message=why)
+    ei, ej = o.enc[i], o.enc[j]
+    lim = _T2_LIMIT
+    if ei is None or ej is None or ei[1] is None or ej[1] is None or abs(ei[1]) > lim or abs(ej[1]) > lim:
+        for leg in (i, j):
+            why = check_encoder(o, leg, True)
+            if why:
+                return ClosedForm(status=Status.DEGENERATE if "singular" in why else Status.NO_SOLUTION, message=why)
     pc = pair_consts(C, i, j)
     if pc.shared:
         return ClosedForm(status=Status.DEGENERATE, message=f"legs {i + 1} and {j + 1} share a platform joint: B{i + 1}B{j + 1} does not fix the rotation axis", condition=math.inf)
-    ei, ej = o.enc[i], o.enc[j]
     Bi = leg_point(C, i, o.L[i], ei[0], ei[1])  # type: ignore[index,arg-type]
     Bj = leg_point(C, j, o.L[j], ej[0], ej[1])  # type: ignore[index,arg-type]
     out = _roots_about_axis(C, o, pc, Bi, Bj)
     if isinstance(out, ClosedForm):
         return out
     cands, k, cond = out
-    used = frozenset({f"L{i + 1}", f"L{j + 1}", f"L{k + 1}", f"t1_{i + 1}", f"t2_{i + 1}", f"t1_{j + 1}", f"t2_{j + 1}"})
+    used = pc.used.get(k)
+    if used is None:
+        used = pc.used[k] = frozenset({f"L{i + 1}", f"L{j + 1}", f"L{k + 1}", f"t1_{i + 1}", f"t2_{i + 1}", f"t1_{j + 1}", f"t2_{j + 1}"})
     return ClosedForm(cands, used, cond)
 
 

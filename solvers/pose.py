@@ -5,7 +5,7 @@ coordinates to base coordinates."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -30,6 +30,27 @@ class Pose:
         object.__setattr__(self, "position", p)
         object.__setattr__(self, "quaternion", q)
         object.__setattr__(self, "_R", quat_to_matrix(q))
+
+    @classmethod
+    def _deferred(cls, build: Callable[[], tuple[Array, Array, Array]]) -> "Pose":
+        """A pose whose arrays are made by ``build() -> (position, quaternion, R)`` on first use.
+
+        For the solver's runner-up candidates: most are never looked at, and
+        three small numpy arrays per pose are a measurable part of a solve.
+        """
+        pose = object.__new__(cls)
+        pose.__dict__["_build"] = build
+        return pose
+
+    def __getattr__(self, name: str) -> Any:
+        # Reached only for attributes not set yet, i.e. a _deferred pose's arrays before first use.
+        d = self.__dict__
+        build = d.get("_build")
+        if build is None or name not in ("position", "quaternion", "_R"):
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        d["position"], d["quaternion"], d["_R"] = build()
+        del d["_build"]
+        return d[name]
 
     @property
     def rotation(self) -> Array:

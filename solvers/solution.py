@@ -82,6 +82,13 @@ class Solution:
     worst: str | None = None
     message: str = ""
 
+    @classmethod
+    def _fast(cls, pose: Pose | None, status: Status, method: str, candidates: tuple[Pose, ...], residuals: Mapping[str, float], cost: float, condition: float, iterations: int, refined: bool, worst: str | None, message: str) -> "Solution":
+        """Solution(every field, in order) without the frozen dataclass's per-field setattr (solver hot path)."""
+        s = object.__new__(cls)
+        s.__dict__.update(pose=pose, status=status, method=method, candidates=candidates, residuals=residuals, cost=cost, condition=condition, iterations=iterations, refined=refined, worst=worst, message=message)
+        return s
+
     @property
     def valid(self) -> bool:
         """True when the pose may be used (status UNIQUE)."""

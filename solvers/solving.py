@@ -48,6 +48,7 @@ with the outcome word.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Iterable, Sequence
 
@@ -80,16 +81,24 @@ NEWTON_SINGULAR_COND = 1e12
 # --------------------------------------------------------------------------- helpers
 
 
-def make_pose(p: Sequence[float], R: Sequence[float]) -> Pose:
-    """A Pose from a position tuple and a row-major rotation, without numpy round trips."""
-    q = K.mat_to_quat(R)
-    pose = object.__new__(Pose)
-    object.__setattr__(pose, "position", np.array(p, dtype=float))
-    object.__setattr__(pose, "quaternion", np.array(q))
+def _pose_arrays(p: Sequence[float], R: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(position, quaternion, 3x3 rotation) arrays of a pose given as tuples."""
     # R is orthonormal to round-off (closed forms and Rodrigues updates), so it
     # is stored as is rather than rebuilt from q (same matrix to ~1e-16).
-    object.__setattr__(pose, "_R", np.array(R, dtype=float).reshape(3, 3))
+    return np.array(p, dtype=float), np.array(K.mat_to_quat(R)), np.array(R, dtype=float).reshape(3, 3)
+
+
+def make_pose(p: Sequence[float], R: Sequence[float]) -> Pose:
+    """A Pose from a position tuple and a row-major rotation, without numpy round trips."""
+    pose = object.__new__(Pose)
+    d = pose.__dict__
+    d["position"], d["quaternion"], d["_R"] = _pose_arrays(p, R)
     return pose
+
+
+def _deferred_pose(p: Sequence[float], R: Sequence[float]) -> Pose:
+    """make_pose(p, R), its arrays built on first use (runner-up candidates are rarely read)."""
+    return Pose._deferred(functools.partial(_pose_arrays, p, R))
 
 
 def pose_tuple(pose: Pose) -> tuple[K.Vec, K.Mat]:
@@ -115,31 +124,56 @@ def _step_norm(C: K.Consts, dx: Sequence[float]) -> float:
 
 
 def _weights(C: K.Consts, o: K.Obs) -> list[float]:
-    return [C.wL] * 6 + [C.wP] * len(o.P) + [C.wE] * (o.n - 6 - len(o.P))
+    """1/sigma per measurement in Obs order (cached per sensor pattern; do not modify)."""
+    key = ("weights", o.key)
+    w = C.extra.get(key)
+    if w is None:
+        w = [C.wL] * 6 + [C.wP] * len(o.P) + [C.wE] * (o.n - 6 - len(o.P))
+        C.extra[key] = w
+    return w  # type: ignore[no-any-return]
 
 
 class _Lin:
-    """One candidate linearised over all measurements."""
+    """One candidate linearised over all measurements.
 
-    __slots__ = ("p", "R", "res", "rows", "chol", "dx", "rr", "chi2_lin", "step", "score")
+    The step comes from :func:`.kernel.gauss_newton_step`, which does not keep
+    the Jacobian rows; ``rows`` and ``chol`` (needed only to name the worst
+    sensor) are rebuilt on first use from the same pose, with the same numbers.
+    """
+
+    __slots__ = ("C", "o", "p", "R", "res", "_rows", "_chol", "dx", "rr", "chi2_lin", "step", "score")
 
     def __init__(self, C: K.Consts, o: K.Obs, p: K.Vec, R: K.Mat):
-        self.p, self.R = p, R
-        self.res, self.rows = K.linearise(C, o, p, R)
-        N, g = K.normal_equations(self.res, self.rows)
-        self.dx, self.chol = K.solve_normal(N, g)
-        rr = 0.0
-        for r in self.res:
-            rr += r * r
+        self.C, self.o, self.p, self.R = C, o, p, R
+        self.res, rr, dx, gdx = K.gauss_newton_step(C, o, p, R)
+        self._rows: list[tuple[float, ...]] | None = None
+        self._chol: list[list[float]] | None = None
         self.rr = rr
-        dx = self.dx
+        self.dx = dx
         if dx is None:
             self.chi2_lin = rr
             self.step = math.inf
         else:
-            self.chi2_lin = max(0.0, rr - (g[0] * dx[0] + g[1] * dx[1] + g[2] * dx[2] + g[3] * dx[3] + g[4] * dx[4] + g[5] * dx[5]))
-            self.step = _step_norm(C, dx)
+            self.chi2_lin = max(0.0, rr - gdx)
+            e2 = C.ell * C.ell
+            self.step = math.sqrt(dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2] + e2 * (dx[3] * dx[3] + dx[4] * dx[4] + dx[5] * dx[5]))
         self.score = self.chi2_lin
+
+    @property
+    def rows(self) -> list[tuple[float, ...]]:
+        """Weighted Jacobian rows at (p, R), Obs order (see :func:`.kernel.linearise`)."""
+        if self._rows is None:
+            self._rows = K.linearise(self.C, self.o, self.p, self.R)[1]
+        return self._rows
+
+    @property
+    def chol(self) -> list[list[float]] | None:
+        """Lower Cholesky factor of J^T J (None when singular)."""
+        if self.dx is None:
+            return None
+        if self._chol is None:
+            self._chol = K.solve_normal(*K.normal_equations(self.res, self.rows))[1]
+        return self._chol
 
 
 def _worst(o: K.Obs, res: Sequence[float], rows: Sequence[Sequence[float]], chol: list[list[float]] | None) -> tuple[str, float]:
@@ -235,17 +269,11 @@ def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, ensure_one: bool = True) -
     sig_l = 3.0 / C.wL + max(o.L) * sig_e
     lim_l = GATE * sig_l
     lim_e = GATE * sig_e
-    n = o.n
-    raws = []
+    raws: list[_Raw | None] = []
     for p, R in cf.candidates:
-        res = [0.0] * n
-        gated = False
-        for k, val, resid_w, w in K.residuals_of(C, o, p, R, items):
-            res[k] = resid_w
-            if abs(val) > (lim_l if k < 6 + len(o.P) else lim_e):
-                gated = True
-        raws.append(_Raw(p, R, res) if gated else None)
-    if ensure_one and all(r is not None for r in raws):
+        res = K.gate_residuals(C, o, p, R, items, lim_l, lim_e)
+        raws.append(None if res is None else _Raw(p, R, res))
+    if ensure_one and None not in raws:
         b = min(range(len(raws)), key=lambda k: raws[k].rr)  # type: ignore[union-attr]
         raws[b] = None
     return [r if r is not None else _Lin(C, o, *cf.candidates[k]) for k, r in enumerate(raws)]
@@ -437,34 +465,38 @@ def select(C: K.Consts, o: K.Obs, method: str, cf: Mth.ClosedForm, refine: bool,
     else:
         lins = _gated(C, o, cf)
     n = len(lins)
-    radii = [MAX_MOVE] * n
-    if n > 1:
-        if n == 2:
-            radii = [_radius2(C, (lins[0].p, lins[0].R), (lins[1].p, lins[1].R))] * 2
-        else:
-            for a in range(n):
-                sep = min(distance(C, (lins[a].p, lins[a].R), (lins[b].p, lins[b].R)) for b in range(n) if b != a)
-                radii[a] = min(MAX_MOVE, 0.5 * sep)
+    if n == 1:
+        radii = [MAX_MOVE]
+        order = [0]
+    elif n == 2:
+        l0, l1 = lins
+        r = _radius2(C, (l0.p, l0.R), (l1.p, l1.R))
+        radii = [r, r]
+        l0.score = l0.rr if l0.step > r else l0.chi2_lin
+        l1.score = l1.rr if l1.step > r else l1.chi2_lin
+        order = [1, 0] if l1.score < l0.score else [0, 1]  # what sorted() gives for two
+    else:
+        radii = [MAX_MOVE] * n
+        for a in range(n):
+            sep = min(distance(C, (lins[a].p, lins[a].R), (lins[b].p, lins[b].R)) for b in range(n) if b != a)
+            radii[a] = min(MAX_MOVE, 0.5 * sep)
         for a in range(n):
             lins[a].score = lins[a].rr if lins[a].step > radii[a] else lins[a].chi2_lin
         order = sorted(range(n), key=lambda k: lins[k].score)
-    else:
-        order = [0]
     dof = o.n - 6
     T = K.chi2_threshold(dof)
     best = lins[order[0]]
     ambiguous = n > 1 and dof > 0 and lins[order[1]].score <= T
     w = _weights(C, o)
     message = ""
+    worst = None
     if refine:
         p, R, its, kept, note = _refine(C, o, best, radii[order[0]], max_iterations, tol)
         message = note
         res = K.residuals(C, o, p, R)
-        chi2 = sum(r * r for r in res)
-        names = o.names
-        residuals = {names[k]: res[k] / w[k] for k in range(o.n)}
+        chi2 = sum([r * r for r in res])
+        residuals = {nm: r / wk for nm, r, wk in zip(o.names, res, w)}
         inconsistent = dof > 0 and chi2 > T
-        worst = None
         if inconsistent:
             fin = _Lin(C, o, p, R)
             worst, wv = _worst(o, fin.res, fin.rows, fin.chol)
@@ -473,7 +505,6 @@ def select(C: K.Consts, o: K.Obs, method: str, cf: Mth.ClosedForm, refine: bool,
         chi2 = best.chi2_lin
         residuals = {nm: best.res[k] / w[k] for k, nm in enumerate(o.names) if nm not in cf.used}
         inconsistent = dof > 0 and chi2 > T
-        worst = None
         if inconsistent:
             e = best.res
             if best.dx is not None:
@@ -486,9 +517,9 @@ def select(C: K.Consts, o: K.Obs, method: str, cf: Mth.ClosedForm, refine: bool,
         lk = lins[k]
         if ambiguous and k == order[1] and refine:
             pk, Rk, _, _, _ = _refine(C, o, lk, radii[k], max_iterations, tol)
-            cands.append(make_pose(pk, Rk))
+            cands.append(_deferred_pose(pk, Rk))
         else:
-            cands.append(make_pose(lk.p, lk.R))
+            cands.append(_deferred_pose(lk.p, lk.R))
     if inconsistent:
         status = Status.INCONSISTENT
         message = (f"chi2 = {chi2:.4g} > {T:.4g} ({dof} dof): the measurements disagree beyond the noise; worst {worst} ({wv:.1f} sigma)" + (f"; {message}" if message else ""))
@@ -497,7 +528,7 @@ def select(C: K.Consts, o: K.Obs, method: str, cf: Mth.ClosedForm, refine: bool,
         message = f"two poses fit within the noise (runner-up chi2 {lins[order[1]].score:.3g} <= {T:.3g})" + (f"; {message}" if message else "")
     else:
         status = Status.UNIQUE
-    return Solution(pose, status, method, tuple(cands), residuals, cost, cf.condition, its, kept, worst, message)
+    return Solution._fast(pose, status, method, tuple(cands), residuals, cost, cf.condition, its, kept, worst, message)
 
 
 # --------------------------------------------------------------------------- lengths_only
