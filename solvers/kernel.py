@@ -704,26 +704,35 @@ def gauss_newton_step(C: Consts, o: Obs, p: Vec, R: Mat) -> tuple[list[float], f
     return res, rr, [x0, x1, x2, x3, x4, x5], g0 * x0 + g1 * x1 + g2 * x2 + g3 * x3 + g4 * x4 + g5 * x5
 
 
-def gate_residuals(C: Consts, o: Obs, p: Vec, R: Mat, items: Sequence[tuple[int, int, int]], lim_l: float, lim_e: float) -> list[float] | None:
+def gate_residuals(C: Consts, o: Obs, p: Vec, R: Mat, items: Sequence[tuple[int, int, int]], lim_l: float, lim_e: float) -> tuple[list[float], float] | None:
     """The selected measurements' misfit at (p, R) against per-kind limits (the candidate gate).
 
     items as in :func:`residuals_of`; lim_l (m) applies to lengths (kinds 0
     and 1), lim_e (rad) to encoders.  Returns None when every residual is
-    within its limit, else the weighted residuals of the items (from
-    residuals_of) in a vector of all o.n measurements, zeros elsewhere.
+    within its limit, else (the weighted residuals of the items in a vector
+    of all o.n measurements, zeros elsewhere; the sum of their squares).  The
+    same numbers as residuals_of.
     """
     px, py, pz = p
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
     sqrt = math.sqrt
+    far = False
+    got = []
     for col, kind, i in items:
         ax, ay, az, bx, by, bz = C.pasc[i] if kind == 1 else C.legc[i]
         dx = px + r00 * bx + r01 * by + r02 * bz - ax
         dy = py + r10 * bx + r11 * by + r12 * bz - ay
         dz = pz + r20 * bx + r21 * by + r22 * bz - az
         if kind == 0:
-            far = abs(o.L[i] - sqrt(dx * dx + dy * dy + dz * dz)) > lim_l
+            r = o.L[i] - sqrt(dx * dx + dy * dy + dz * dz)
+            w = C.wL
+            if not far:
+                far = abs(r) > lim_l
         elif kind == 1:
-            far = abs(o.P[i] - sqrt(dx * dx + dy * dy + dz * dz)) > lim_l
+            r = o.P[i] - sqrt(dx * dx + dy * dy + dz * dz)
+            w = C.wP
+            if not far:
+                far = abs(r) > lim_l
         else:
             u0, u1, u2, v0, v1, v2, w0, w1, w2 = C.axc[i]
             X = dx * w0 + dy * w1 + dz * w2
@@ -733,11 +742,14 @@ def gate_residuals(C: Consts, o: Obs, p: Vec, R: Mat, items: Sequence[tuple[int,
                 r = wrap(e[0] - math.atan2(Y, X))  # type: ignore[index]
             else:
                 r = e[1] - math.atan2(dx * u0 + dy * u1 + dz * u2, sqrt(X * X + Y * Y))  # type: ignore[index,operator]
-            far = abs(r) > lim_e
-        if far:
-            # past the gate: the raw score wants every item's residual
-            out = [0.0] * o.n
-            for col2, _, rw, _ in residuals_of(C, o, p, R, items):
-                out[col2] = rw
-            return out
-    return None
+            w = C.wE
+            if not far:
+                far = abs(r) > lim_e
+        got.append((col, r * w))
+    if not far:
+        return None
+    out = [0.0] * o.n
+    for col, rw in got:
+        out[col] = rw
+    # = sum of squares over `out`: the zeros add nothing, exactly
+    return out, sum([rw * rw for _, rw in got])

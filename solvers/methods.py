@@ -143,8 +143,14 @@ def _roots_about_axis(C: Consts, o: Obs, pc: PairConsts, Bi: Vec, Bj: Vec) -> Cl
     Dm = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
     if Dm < SHARED_JOINT_TOL:
         return ClosedForm(status=Status.DEGENERATE, message="B_i and B_j coincide: the rotation axis B_iB_j is undefined")
-    e0, e1, e2 = e = (e0 / Dm, e1 / Dm, e2 / Dm)
-    (g0, g1, g2), (h0, h1, h2) = _perp_frame(e)
+    e0, e1, e2 = e0 / Dm, e1 / Dm, e2 / Dm
+    # (g, h) = _perp_frame(e), inline (same operations)
+    a0, a1, a2 = abs(e0), abs(e1), abs(e2)
+    k0, k1, k2 = (1.0, 0.0, 0.0) if a0 <= a1 and a0 <= a2 else ((0.0, 1.0, 0.0) if a1 <= a2 else (0.0, 0.0, 1.0))
+    g0, g1, g2 = k1 * e2 - k2 * e1, k2 * e0 - k0 * e2, k0 * e1 - k1 * e0
+    n = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+    g0, g1, g2 = g0 / n, g1 / n, g2 / n
+    h0, h1, h2 = e1 * g2 - e2 * g1, e2 * g0 - e0 * g2, e0 * g1 - e1 * g0
     M0 = (Bi[0] + Bj[0]) / 2
     M1 = (Bi[1] + Bj[1]) / 2
     M2 = (Bi[2] + Bj[2]) / 2

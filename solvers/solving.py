@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -114,10 +115,6 @@ def distance(C: K.Consts, a: tuple[K.Vec, K.Mat], b: tuple[K.Vec, K.Mat]) -> flo
     return math.sqrt(dp2 + (C.ell * ang) ** 2)
 
 
-def _apply(p: K.Vec, R: K.Mat, dx: Sequence[float]) -> tuple[K.Vec, K.Mat]:
-    return (p[0] + dx[0], p[1] + dx[1], p[2] + dx[2]), K.rotate_left(dx[3], dx[4], dx[5], R)
-
-
 def _step_norm(C: K.Consts, dx: Sequence[float]) -> float:
     e2 = C.ell * C.ell
     return math.sqrt(dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2] + e2 * (dx[3] * dx[3] + dx[4] * dx[4] + dx[5] * dx[5]))
@@ -155,8 +152,7 @@ class _Lin:
             self.step = math.inf
         else:
             self.chi2_lin = max(0.0, rr - gdx)
-            e2 = C.ell * C.ell
-            self.step = math.sqrt(dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2] + e2 * (dx[3] * dx[3] + dx[4] * dx[4] + dx[5] * dx[5]))
+            self.step = _step_norm(C, dx)
         self.score = self.chi2_lin
 
     @property
@@ -201,20 +197,21 @@ def _refine(C: K.Consts, o: K.Obs, lin: _Lin, radius: float, max_iter: int, tol:
     start = (lin.p, lin.R)
     p, R = lin.p, lin.R
     dx = lin.dx
+    s = lin.step  # _step_norm(C, dx)
     rho_min = max(1e-3, min(o.L))
     it = 0
     acc = 0.0  # sum of step norms: an upper bound of the distance moved (triangle inequality)
     while dx is not None and it < max_iter:
-        p, R = _apply(p, R, dx)
+        p = (p[0] + dx[0], p[1] + dx[1], p[2] + dx[2])
+        R = K.rotate_left(dx[3], dx[4], dx[5], R)
         it += 1
-        s = _step_norm(C, dx)
         acc += s
         if not math.isfinite(s) or (acc > radius and distance(C, start, (p, R)) > radius):
             return start[0], start[1], it, False, f"refinement left the candidate's branch (moved more than {radius:.3g} m); closed-form pose kept"
         if s < tol or s * s / rho_min < tol:
             break
         nl = _Lin(C, o, p, R)
-        dx = nl.dx
+        dx, s = nl.dx, nl.step
     if dx is None and it == 0:
         return p, R, 0, False, "refinement skipped: the weighted Jacobian is rank-deficient"
     return p, R, it, True, ""
@@ -229,12 +226,13 @@ class _Raw:
 
     __slots__ = ("p", "R", "res", "rows", "chol", "dx", "rr", "chi2_lin", "step", "score")
 
-    def __init__(self, p: K.Vec, R: K.Mat, res: list[float]):
+    def __init__(self, p: K.Vec, R: K.Mat, res: list[float], rr: float | None = None):
+        """res: weighted residuals; rr: sum of their squares when already known."""
         self.p, self.R, self.res = p, R, res
         self.rows: list[tuple[float, ...]] = []
         self.chol = None
         self.dx = None
-        self.rr = self.chi2_lin = self.score = sum(r * r for r in res)
+        self.rr = self.chi2_lin = self.score = sum(r * r for r in res) if rr is None else rr
         self.step = math.inf
 
 
@@ -271,8 +269,8 @@ def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, ensure_one: bool = True) -
     lim_e = GATE * sig_e
     raws: list[_Raw | None] = []
     for p, R in cf.candidates:
-        res = K.gate_residuals(C, o, p, R, items, lim_l, lim_e)
-        raws.append(None if res is None else _Raw(p, R, res))
+        far = K.gate_residuals(C, o, p, R, items, lim_l, lim_e)
+        raws.append(None if far is None else _Raw(p, R, *far))
     if ensure_one and None not in raws:
         b = min(range(len(raws)), key=lambda k: raws[k].rr)  # type: ignore[union-attr]
         raws[b] = None
@@ -365,6 +363,25 @@ def _resolve(geometry: Geometry, C: K.Consts, o: K.Obs, method: str, legs: Seque
     return method, legs0, ""
 
 
+def _in_ranges(C: K.Consts, o: K.Obs) -> bool:
+    """True when every reading is within its range (the fast test; _check_ranges says which is not)."""
+    for x, (lo, hi) in zip(o.L + o.P if o.P else o.L, C.len_range):
+        if not lo <= x <= hi:
+            return False
+    enc = o.enc
+    t1r, t2r = C.t1_range, C.t2_range
+    for i, has2 in o.encl:
+        e = enc[i]
+        lo, hi = t1r[i]
+        if not lo <= e[0] <= hi:  # type: ignore[index]
+            return False
+        if has2:
+            lo, hi = t2r[i]
+            if not lo <= e[1] <= hi:  # type: ignore[index,operator]
+                return False
+    return True
+
+
 def _check_ranges(C: K.Consts, o: K.Obs) -> str:
     for i, x in enumerate(list(o.L) + list(o.P)):
         lo, hi = C.len_range[i]
@@ -430,12 +447,16 @@ def solve(
     if why:
         return Solution(None, Status.NO_SOLUTION, method, message=why)
     # U-joint singularity before ranges: at |t2| ~ 90 deg the reading is not wrong, the joint is singular
+    enc = o.enc
     for i in legs0 or ():
-        why = Mth.check_encoder(o, i, False)
-        if why and "singular" in why:
-            return Solution(None, Status.DEGENERATE, method, condition=math.inf, message=why)
-    why = _check_ranges(C, o)
-    if why:
+        e = enc[i]
+        if e is not None and e[1] is not None and abs(e[1]) > Mth._T2_LIMIT:  # check_encoder's singular case
+            why = Mth.check_encoder(o, i, False)
+            if why and "singular" in why:
+                return Solution(None, Status.DEGENERATE, method, condition=math.inf, message=why)
+    if not _in_ranges(C, o):
+        why = _check_ranges(C, o)
+        return Solution(None, Status.NO_SOLUTION, method, message=why)
         return Solution(None, Status.NO_SOLUTION, method, message=why)
     if method == "lengths_only":
         return newton(geometry, measurement, prior, _C=C, _o=o)
@@ -494,8 +515,8 @@ def select(C: K.Consts, o: K.Obs, method: str, cf: Mth.ClosedForm, refine: bool,
         p, R, its, kept, note = _refine(C, o, best, radii[order[0]], max_iterations, tol)
         message = note
         res = K.residuals(C, o, p, R)
-        chi2 = sum([r * r for r in res])
-        residuals = {nm: r / wk for nm, r, wk in zip(o.names, res, w)}
+        chi2 = sum(map(operator.mul, res, res))
+        residuals = dict(zip(o.names, map(operator.truediv, res, w)))
         inconsistent = dof > 0 and chi2 > T
         if inconsistent:
             fin = _Lin(C, o, p, R)
