@@ -154,6 +154,8 @@ class Consts:
         self.ap: list[Vec] = [tuple(float(x) for x in p.base) for p in g.passive_legs]  # type: ignore[misc]
         self.bp: list[Vec] = [tuple(float(x) for x in p.platform) for p in g.passive_legs]  # type: ignore[misc]
         self.len_range = [(leg.min_length, leg.max_length) for leg in g.legs] + [(p.min_length, p.max_length) for p in g.passive_legs]
+        self.len_lo = [lo for lo, _ in self.len_range]
+        self.len_hi = [hi for _, hi in self.len_range]
         self.t1_range = [leg.t1_range for leg in g.legs]
         self.t2_range = [leg.t2_range for leg in g.legs]
         s = g.sensors
@@ -704,10 +706,15 @@ def gauss_newton_step(C: Consts, o: Obs, p: Vec, R: Mat) -> tuple[list[float], f
     return res, rr, [x0, x1, x2, x3, x4, x5], g0 * x0 + g1 * x1 + g2 * x2 + g3 * x3 + g4 * x4 + g5 * x5
 
 
-def gate_residuals(C: Consts, o: Obs, p: Vec, R: Mat, items: Sequence[tuple[int, int, int]], lim_l: float, lim_e: float) -> tuple[list[float], float] | None:
+def gate_plan(C: Consts, items: Sequence[tuple[int, int, int]]) -> list[tuple[Any, ...]]:
+    """items of :func:`residuals_of` with the joint centres appended, the form :func:`gate_residuals` reads."""
+    return [(col, kind, i) + (C.pasc[i] if kind == 1 else C.legc[i]) for col, kind, i in items]
+
+
+def gate_residuals(C: Consts, o: Obs, p: Vec, R: Mat, plan: Sequence[tuple[Any, ...]], lim_l: float, lim_e: float) -> tuple[list[float], float] | None:
     """The selected measurements' misfit at (p, R) against per-kind limits (the candidate gate).
 
-    items as in :func:`residuals_of`; lim_l (m) applies to lengths (kinds 0
+    plan: from :func:`gate_plan`.  lim_l (m) applies to lengths (kinds 0
     and 1), lim_e (rad) to encoders.  Returns None when every residual is
     within its limit, else (the weighted residuals of the items in a vector
     of all o.n measurements, zeros elsewhere; the sum of their squares).  The
@@ -718,21 +725,21 @@ def gate_residuals(C: Consts, o: Obs, p: Vec, R: Mat, items: Sequence[tuple[int,
     sqrt = math.sqrt
     far = False
     got = []
-    for col, kind, i in items:
-        ax, ay, az, bx, by, bz = C.pasc[i] if kind == 1 else C.legc[i]
+    L = o.L
+    for col, kind, i, ax, ay, az, bx, by, bz in plan:
         dx = px + r00 * bx + r01 * by + r02 * bz - ax
         dy = py + r10 * bx + r11 * by + r12 * bz - ay
         dz = pz + r20 * bx + r21 * by + r22 * bz - az
         if kind == 0:
-            r = o.L[i] - sqrt(dx * dx + dy * dy + dz * dz)
-            w = C.wL
-            if not far:
-                far = abs(r) > lim_l
-        elif kind == 1:
+            r = L[i] - sqrt(dx * dx + dy * dy + dz * dz)
+            got.append((col, r * C.wL))
+            if abs(r) > lim_l:
+                far = True
+            continue
+        if kind == 1:
             r = o.P[i] - sqrt(dx * dx + dy * dy + dz * dz)
             w = C.wP
-            if not far:
-                far = abs(r) > lim_l
+            lim = lim_l
         else:
             u0, u1, u2, v0, v1, v2, w0, w1, w2 = C.axc[i]
             X = dx * w0 + dy * w1 + dz * w2
@@ -743,9 +750,10 @@ def gate_residuals(C: Consts, o: Obs, p: Vec, R: Mat, items: Sequence[tuple[int,
             else:
                 r = e[1] - math.atan2(dx * u0 + dy * u1 + dz * u2, sqrt(X * X + Y * Y))  # type: ignore[index,operator]
             w = C.wE
-            if not far:
-                far = abs(r) > lim_e
+            lim = lim_e
         got.append((col, r * w))
+        if abs(r) > lim:
+            far = True
     if not far:
         return None
     out = [0.0] * o.n

@@ -260,7 +260,7 @@ def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, ensure_one: bool = True) -
                 items.append((k, 2 if nm[1] == "1" else 3, int(nm[3:]) - 1))
         if len(C.extra) > 4096:
             C.extra.clear()
-        C.extra[key] = items
+        items = C.extra[key] = K.gate_plan(C, items)
     kappa = 5.0 * max(1.0, cf.condition if math.isfinite(cf.condition) else 1.0)
     sig_e = kappa / C.wE
     # sig_l depends on the measured lengths: compare in units of one sigma_pred
@@ -365,9 +365,9 @@ def _resolve(geometry: Geometry, C: K.Consts, o: K.Obs, method: str, legs: Seque
 
 def _in_ranges(C: K.Consts, o: K.Obs) -> bool:
     """True when every reading is within its range (the fast test; _check_ranges says which is not)."""
-    for x, (lo, hi) in zip(o.L + o.P if o.P else o.L, C.len_range):
-        if not lo <= x <= hi:
-            return False
+    L = o.L + o.P if o.P else o.L
+    if not (all(map(operator.le, C.len_lo, L)) and all(map(operator.le, L, C.len_hi))):
+        return False
     enc = o.enc
     t1r, t2r = C.t1_range, C.t2_range
     for i, has2 in o.encl:
