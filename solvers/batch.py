@@ -151,37 +151,53 @@ def _wrap(a: Array) -> Array:
 
 
 def _quat_b(R: Array) -> Array:
-    """:func:`rotation.matrix_to_quat` of R (M, 3, 3) on whole columns, no per-branch masks.
+    """:func:`rotation.matrix_to_quat` of R (M, 3, 3) on whole columns, no per-branch masks (see _quat_cols)."""
+    return _quat_cols(*(R[:, r, c] for r in range(3) for c in range(3))).T
+
+
+def _quat_cols(r00: Array, r01: Array, r02: Array, r10: Array, r11: Array, r12: Array, r20: Array, r21: Array, r22: Array) -> Array:
+    """Quaternions (4, M) (w, x, y, z) of the rotations given as nine (M,) columns, as matrix_to_quat.
 
     Same Shepperd branch per row (trace, r00, r11, r22: the largest, first on
     ties), same formulas, same normalisation and sign (w >= 0).  When every row
     takes the trace branch (rotations under 90 deg: the chosen poses) the other
     branches are not formed at all.
     """
-    r00, r11, r22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
     tr = r00 + r11 + r22
     first = (tr >= r00) & (tr >= r11) & (tr >= r22)
-    a = R[:, 2, 1] - R[:, 1, 2]
-    b = R[:, 0, 2] - R[:, 2, 0]
-    c = R[:, 1, 0] - R[:, 0, 1]
-    out = np.empty((R.shape[0], 4))
+    a = r21 - r12
+    b = r02 - r20
+    c = r10 - r01
+    out = np.empty((4, tr.shape[0]))
     if np.all(first):
         s = np.sqrt(1.0 + tr) * 2
-        out[:, 0], out[:, 1], out[:, 2], out[:, 3] = 0.25 * s, a / s, b / s, c / s
+        out[0] = 0.25 * s
+        np.divide(a, s, out=out[1])
+        np.divide(b, s, out=out[2])
+        np.divide(c, s, out=out[3])
     else:
-        k = np.where(first, 0, np.where((r00 >= r11) & (r00 >= r22), 1, np.where(r11 >= r22, 2, 3)))
-        s = np.sqrt(1.0 + np.choose(k, [tr, r00 - r11 - r22, r11 - r00 - r22, r22 - r00 - r11])) * 2
-        d = R[:, 0, 1] + R[:, 1, 0]
-        e = R[:, 0, 2] + R[:, 2, 0]
-        f = R[:, 1, 2] + R[:, 2, 1]
+        # branch masks (np.where chains: np.choose is ~3x slower per element)
+        b1 = ~first & (r00 >= r11) & (r00 >= r22)
+        b2 = ~first & ~b1 & (r11 >= r22)
+        b3 = ~(first | b1 | b2)
+
+        def sel(x0: Array, x1: Array, x2: Array, x3: Array) -> Array:
+            return np.where(b1, x1, np.where(b2, x2, np.where(b3, x3, x0)))
+
+        s = np.sqrt(1.0 + sel(tr, r00 - r11 - r22, r11 - r00 - r22, r22 - r00 - r11)) * 2
+        d = r01 + r10
+        e = r02 + r20
+        f = r12 + r21
         q4 = 0.25 * s
         a, b, c, d, e, f = a / s, b / s, c / s, d / s, e / s, f / s
-        out[:, 0] = np.choose(k, [q4, a, b, c])
-        out[:, 1] = np.choose(k, [a, q4, d, e])
-        out[:, 2] = np.choose(k, [b, d, q4, f])
-        out[:, 3] = np.choose(k, [c, e, f, q4])
-    n = np.sqrt(out[:, 0] * out[:, 0] + out[:, 1] * out[:, 1] + out[:, 2] * out[:, 2] + out[:, 3] * out[:, 3])
-    out /= np.where(out[:, 0] < 0.0, -n, n)[:, None]
+        out[0] = sel(q4, a, b, c)
+        out[1] = sel(a, q4, d, e)
+        out[2] = sel(b, d, q4, f)
+        out[3] = sel(c, e, f, q4)
+    n = out[0] * out[0] + out[1] * out[1] + out[2] * out[2] + out[3] * out[3]
+    np.sqrt(n, out=n)
+    n[out[0] < 0.0] *= -1.0
+    out /= n
     return out
 
 
@@ -1036,97 +1052,144 @@ def _leg_point_f(C: K.Consts, i: int, rho: Array, t1: Array, t2: Array) -> tuple
     return ax + m * ux + kc * wx - ks * vx, ay + m * uy + kc * wy - ks * vy, az + m * uz + kc * wz - ks * vz
 
 
-def _lin_f(C: K.Consts, i: int, j: int, meas: Array, X: Array, full: bool = True) -> dict[str, Array]:
-    """Linearise poses X (12, K) over the 10 measurements meas (10, K) of four_angles on legs i, j.
+class _FastConsts:
+    """Per (geometry, pair i, j) constants of the fast path as broadcastable float64 columns."""
 
+    def __init__(self, C: K.Consts, i: int, j: int):
+        self.i, self.j = i, j
+        self.pc = pc = Mth.pair_consts(C, i, j)
+        col = lambda vals: np.array(vals, dtype=float).T.reshape(3, -1, 1)  # noqa: E731  (3, n, 1)
+        self.A, self.B = col(C.a), col(C.b)  # (3, 6, 1)
+        self.U, self.V, self.W = col([C.u[i], C.u[j]]), col([C.v[i], C.v[j]]), col([C.w[i], C.w[j]])  # (3, 2, 1)
+        ks = [o[0] for o in pc.others]
+        self.ks = np.array(ks)
+        self.Ak = col([C.a[k] for k in ks])  # (3, no, 1) the other legs' base joints
+        self.Bk = self.B[:, ks]
+        self.Ak4 = self.Ak[:, :, :, None]  # (3, no, 1, 1) against (2, M) candidate pairs
+        self.Bk4 = self.Bk[:, :, :, None]
+        self.al = np.array([[o[1]] for o in pc.others])  # (no, 1)
+        self.d2 = np.array([[o[4]] for o in pc.others])
+        self.cchi = np.array([math.cos(o[5]) for o in pc.others])
+        self.schi = np.array([math.sin(o[5]) for o in pc.others])
+        self.legs = [i, j]
+
+
+def _fast_consts(C: K.Consts, i: int, j: int) -> _FastConsts:
+    key = ("batch_fast", i, j)
+    fc = C.extra.get(key)
+    if fc is None:
+        fc = C.extra[key] = _FastConsts(C, i, j)
+    return fc
+
+
+def _chol6(N: Array, g: Array) -> tuple[Array, Array]:
+    """Component-major 6x6 Cholesky solve N x = g for K systems at once: x (6, K), ok (K,).
+
+    N (6, 6, K): only the upper triangle N[a, b], b >= a, is read.  Same
+    algorithm and singularity test as kernel.solve_normal / _chol_solve_T
+    (a pivot <= 1e-14 x the largest diagonal entry: not ok); the inner sums
+    are einsums over the stacked factor, so a column of the factor costs a
+    handful of numpy calls instead of one per entry.
+    """
+    K_ = N.shape[2]
+    diag = N[np.arange(6), np.arange(6)]  # (6, K)
+    tol = diag.max(axis=0)
+    tol *= 1e-14
+    Lt = np.empty((6, 6, K_))  # Lt[j, i] = L[i, j] (transposed: column j of L is the contiguous block Lt[j, j:])
+    inv = np.empty((6, K_))
+    ok = np.ones(K_, dtype=bool)
+    for j in range(6):
+        if j:
+            s = diag[j] - np.einsum("km,km->m", Lt[:j, j], Lt[:j, j])
+        else:
+            s = diag[0].copy()
+        ok &= s > tol
+        d = np.sqrt(np.where(s > 0, s, 1.0))
+        Lt[j, j] = d
+        np.divide(1.0, d, out=inv[j])
+        if j < 5:
+            if j:
+                t = N[j, j + 1 :] - np.einsum("kim,km->im", Lt[:j, j + 1 :], Lt[:j, j])
+            else:
+                t = N[0, 1:]
+            np.multiply(t, inv[j], out=Lt[j, j + 1 :])
+    y = np.empty((6, K_))
+    np.multiply(g[0], inv[0], out=y[0])
+    for i in range(1, 6):
+        t = g[i] - np.einsum("km,km->m", Lt[:i, i], y[:i])
+        np.multiply(t, inv[i], out=y[i])
+    x = np.empty((6, K_))
+    np.multiply(y[5], inv[5], out=x[5])
+    for i in range(4, -1, -1):
+        t = y[i] - np.einsum("km,km->m", Lt[i, i + 1 :], x[i + 1 :])
+        np.multiply(t, inv[i], out=x[i])
+    return x, ok
+
+
+def _lin_s(C: K.Consts, fc: _FastConsts, meas: Array, X: Array, full: bool = True) -> dict[str, Array]:
+    """Linearise poses X (12, K) over the 10 four_angles measurements meas (10, K).
+
+    Internal measurement order L1..L6, t1_i, t1_j, t2_i, t2_j; the six legs (and
+    the two encoder legs) are stacked on a leading axis so that every numpy
+    call works on 6K (2K) elements: fewer, longer calls (less interpreter
+    time, and long enough for a second thread to run while one holds the GIL).
     Returns res (10, K) weighted residuals, and with full: dx (6, K), ok, rr,
-    chi2_lin, step (as _LinB).  full=False: residuals only (no Jacobian).
+    chi2, step (as _LinB).  full=False: residuals only.
     """
     K_ = X.shape[1]
     wL, wE = C.wL, C.wE
-    px, py, pz = X[0], X[1], X[2]
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = X[3], X[4], X[5], X[6], X[7], X[8], X[9], X[10], X[11]
+    R = X[3:].reshape(3, 3, K_)
+    Bx, By, Bz = fc.B[0], fc.B[1], fc.B[2]
+    q = np.empty((3, 6, K_))
+    for r in range(3):
+        qr = q[r]
+        np.multiply(R[r, 0], Bx, out=qr)
+        qr += R[r, 1] * By
+        qr += R[r, 2] * Bz
+    d = q + X[:3, None, :]
+    d -= fc.A
+    rho = d[0] * d[0]
+    rho += d[1] * d[1]
+    rho += d[2] * d[2]
+    np.sqrt(rho, out=rho)
     res = np.empty((10, K_))
-    J = np.empty((6, 10, K_)) if full else None
-    legs = {}
-    for row in range(6):
-        (ax, ay, az), (bx, by, bz) = C.a[row], C.b[row]
-        qx = r00 * bx + r01 * by + r02 * bz
-        qy = r10 * bx + r11 * by + r12 * bz
-        qz = r20 * bx + r21 * by + r22 * bz
-        dx = px + qx
-        dx -= ax
-        dy = py + qy
-        dy -= ay
-        dz = pz + qz
-        dz -= az
-        rho = dx * dx
-        rho += dy * dy
-        rho += dz * dz
-        np.sqrt(rho, out=rho)
-        r = res[row]
-        np.subtract(meas[row], rho, out=r)
-        r *= wL
-        if row in (i, j):
-            legs[row] = (dx, dy, dz, qx, qy, qz, rho)
-        if full:
-            inv = wL / rho
-            nx, ny, nz = J[0, row], J[1, row], J[2, row]  # type: ignore[index]
-            np.multiply(dx, inv, out=nx)
-            np.multiply(dy, inv, out=ny)
-            np.multiply(dz, inv, out=nz)
-            np.subtract(qy * nz, qz * ny, out=J[3, row])  # type: ignore[index]
-            np.subtract(qz * nx, qx * nz, out=J[4, row])  # type: ignore[index]
-            np.subtract(qx * ny, qy * nx, out=J[5, row])  # type: ignore[index]
-    row = 6
-    for leg in (i, j):
-        dx, dy, dz, qx, qy, qz, rho = legs[leg]
-        u, v, w = C.u[leg], C.v[leg], C.w[leg]
-        X_ = dx * w[0] + dy * w[1] + dz * w[2]
-        Y = -(dx * v[0] + dy * v[1] + dz * v[2])
-        hh = np.maximum(X_ * X_ + Y * Y, 1e-300)
-        # t1 = atan2(Y, X)
-        r = res[row]
-        np.subtract(meas[row], np.arctan2(Y, X_), out=r)
-        res[row] = _wrap(r)
-        res[row] *= wE
-        if full:
-            k = -wE / hh
-            gx = k * (X_ * v[0] + Y * w[0])
-            gy = k * (X_ * v[1] + Y * w[1])
-            gz = k * (X_ * v[2] + Y * w[2])
-            J[0, row], J[1, row], J[2, row] = gx, gy, gz  # type: ignore[index]
-            np.subtract(qy * gz, qz * gy, out=J[3, row])  # type: ignore[index]
-            np.subtract(qz * gx, qx * gz, out=J[4, row])  # type: ignore[index]
-            np.subtract(qx * gy, qy * gx, out=J[5, row])  # type: ignore[index]
-        row += 1
-        # t2 = atan2(s, h)
-        s = dx * u[0] + dy * u[1] + dz * u[2]
-        h = np.sqrt(hh)
-        r = res[row]
-        np.subtract(meas[row], np.arctan2(s, h), out=r)
-        r *= wE
-        if full:
-            r2 = rho * rho
-            k1 = wE * h / r2
-            k2 = wE * s / (h * r2)
-            gx = k1 * u[0] - k2 * (dx - s * u[0])
-            gy = k1 * u[1] - k2 * (dy - s * u[1])
-            gz = k1 * u[2] - k2 * (dz - s * u[2])
-            J[0, row], J[1, row], J[2, row] = gx, gy, gz  # type: ignore[index]
-            np.subtract(qy * gz, qz * gy, out=J[3, row])  # type: ignore[index]
-            np.subtract(qz * gx, qx * gz, out=J[4, row])  # type: ignore[index]
-            np.subtract(qx * gy, qy * gx, out=J[5, row])  # type: ignore[index]
-        row += 1
+    np.subtract(meas[:6], rho, out=res[:6])
+    res[:6] *= wL
+    e = fc.legs
+    de, qe, rhoe = d[:, e], q[:, e], rho[e]
+    U, V, W = fc.U, fc.V, fc.W
+    Xe = de[0] * W[0] + de[1] * W[1] + de[2] * W[2]
+    Y = de[0] * V[0] + de[1] * V[1] + de[2] * V[2]
+    np.negative(Y, out=Y)
+    hh = Xe * Xe + Y * Y
+    np.maximum(hh, 1e-300, out=hh)
+    t = np.subtract(meas[6:8], np.arctan2(Y, Xe))
+    res[6:8] = _wrap(t)
+    res[6:8] *= wE
+    s = de[0] * U[0] + de[1] * U[1] + de[2] * U[2]
+    h = np.sqrt(hh)
+    np.subtract(meas[8:10], np.arctan2(s, h), out=res[8:10])
+    res[8:10] *= wE
     if not full:
         return {"res": res}
-    Jc = [J[a] for a in range(6)]  # type: ignore[index]
-    N = [[None] * 6 for _ in range(6)]
+    J = np.empty((6, 10, K_))
+    np.multiply(d, wL / rho, out=J[:3, :6])
+    k = -wE / hh
+    np.multiply(Xe * V + Y * W, k, out=J[:3, 6:8])
+    r2 = rhoe * rhoe
+    k1 = wE * h / r2
+    k2 = wE * s / (h * r2)
+    np.subtract(k1 * U, k2 * (de - s * U), out=J[:3, 8:10])
+    Q = np.concatenate([q, qe, qe], axis=1)  # (3, 10, K): the lever arm of every row
+    np.subtract(Q[1] * J[2], Q[2] * J[1], out=J[3])
+    np.subtract(Q[2] * J[0], Q[0] * J[2], out=J[4])
+    np.subtract(Q[0] * J[1], Q[1] * J[0], out=J[5])
+    # normal equations: upper triangle N[a, a:], one einsum per row (the J[a] are contiguous (10, K) blocks)
+    N = np.empty((6, 6, K_))
     for a in range(6):
-        for b in range(a + 1):
-            N[a][b] = N[b][a] = np.einsum("nm,nm->m", Jc[a], Jc[b])
-    g = [np.einsum("nm,nm->m", Jc[a], res) for a in range(6)]
-    dxT, ok, _L = _chol_solve_T(N, g)  # type: ignore[arg-type]
+        np.einsum("bnm,nm->bm", J[a:], J[a], out=N[a, a:])
+    g = np.einsum("anm,nm->am", J, res)
+    dxT, ok = _chol6(N, g)
     rr = np.einsum("nm,nm->m", res, res)
     gdx = g[0] * dxT[0]
     for a in range(1, 6):
@@ -1166,9 +1229,7 @@ def _rotate_left_f(d: Array, X: Array) -> Array:
 
 def _quat_f(X: Array) -> Array:
     """Quaternions (K, 4) of the rotations of pose block X (12, K) (as _quat_b)."""
-    R = np.empty((X.shape[1], 3, 3))
-    R.reshape(-1, 9)[:] = X[3:].T
-    return _quat_b(R)
+    return _quat_cols(*X[3:]).T
 
 
 def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T2: Array, refine: bool, max_iter: int, tol: float) -> dict[str, Any]:
@@ -1177,13 +1238,14 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
     Returns the per-row results and `irregular` (M,) bool: rows to solve again with the general path.
     """
     M = L.shape[0]
-    pc = Mth.pair_consts(C, i, j)
+    fc = _fast_consts(C, i, j)
+    pc = fc.pc
     Lc = np.ascontiguousarray(L.T)  # (6, M)
-    Bix, Biy, Biz = _leg_point_f(C, i, Lc[i], np.ascontiguousarray(T1[:, i]), np.ascontiguousarray(T2[:, i]))
-    Bjx, Bjy, Bjz = _leg_point_f(C, j, Lc[j], np.ascontiguousarray(T1[:, j]), np.ascontiguousarray(T2[:, j]))
-    meas = np.empty((10, M))
+    meas = np.empty((10, M))  # internal order: L1..L6, t1_i, t1_j, t2_i, t2_j
     meas[:6] = Lc
-    meas[6], meas[7], meas[8], meas[9] = T1[:, i], T2[:, i], T1[:, j], T2[:, j]
+    meas[6], meas[7], meas[8], meas[9] = T1[:, i], T1[:, j], T2[:, i], T2[:, j]
+    Bix, Biy, Biz = _leg_point_f(C, i, Lc[i], meas[6], meas[8])
+    Bjx, Bjy, Bjz = _leg_point_f(C, j, Lc[j], meas[7], meas[9])
     # --- the rotation axis B_iB_j and its perpendicular frame (methods._perp_frame)
     ex, ey, ez = Bjx - Bix, Bjy - Biy, Bjz - Biz
     Dm = np.sqrt(ex * ex + ey * ey + ez * ez)
@@ -1203,45 +1265,32 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
     gz *= inv
     hx, hy, hz = ey * gz - ez * gy, ez * gx - ex * gz, ex * gy - ey * gx
     mx, my, mz = (Bix + Bjx) * 0.5, (Biy + Bjy) * 0.5, (Biz + Bjz) * 0.5
-    # --- the other legs: quality of each one's root pair; the best-conditioned one gives the candidates
-    no = len(pc.others)
-    qual = np.empty((no, M))
-    GHR = np.empty((3, no, M))  # G, H, ratio per other leg
-    for col, (k, al, _be, _ga, d2, _chi) in enumerate(pc.others):
-        akx, aky, akz = C.a[k]
-        cx = mx + (al * ex - akx)
-        cy = my + (al * ey - aky)
-        cz = mz + (al * ez - akz)
-        G_ = GHR[0, col]
-        H_ = GHR[1, col]
-        np.multiply(cx, gx, out=G_)
-        G_ += cy * gy
-        G_ += cz * gz
-        np.multiply(cx, hx, out=H_)
-        H_ += cy * hy
-        H_ += cz * hz
-        A = np.sqrt((G_ * G_ + H_ * H_) * d2)
-        A *= 2.0
-        rho = Lc[k]
-        c = rho * rho - (cx * cx + cy * cy + cz * cz) - d2
-        ratio = GHR[2, col]
-        np.divide(c, A, out=ratio)
-        q = qual[col]
-        # (1 - ratio^2) A^2 / rho^2; NaN (A = 0) and |ratio| > 1 are not valid
-        np.multiply(ratio, ratio, out=q)
-        np.subtract(1.0, q, out=q)
-        q *= A * A / (rho * rho)
-        q[~((A > 0.0) & (np.abs(ratio) <= 1.0))] = -np.inf
+    # --- the other legs (stacked, (no, M)): each one's root pair; the best-conditioned one gives the candidates
+    al, Ak = fc.al, fc.Ak
+    cx = mx + (al * ex - Ak[0])
+    cy = my + (al * ey - Ak[1])
+    cz = mz + (al * ez - Ak[2])
+    G_ = cx * gx + cy * gy + cz * gz
+    H_ = cx * hx + cy * hy + cz * hz
+    A = G_ * G_ + H_ * H_
+    A *= fc.d2
+    np.sqrt(A, out=A)
+    A *= 2.0
+    rho = Lc[fc.ks]
+    c = rho * rho - (cx * cx + cy * cy + cz * cz) - fc.d2
+    ratio = c / A
+    # quality (1 - ratio^2) A^2 / rho^2; a leg with A = 0 or |ratio| > 1 has no real root pair
+    qual = 1.0 - ratio * ratio
+    qual *= A * A / (rho * rho)
+    qual[~((A > 0.0) & (np.abs(ratio) <= 1.0))] = -np.inf
     best = np.argmax(qual, axis=0)
-    pick = best[None, None, :]
-    G_, H_, ratio = np.take_along_axis(GHR, np.broadcast_to(pick, (3, 1, M)), axis=1)[:, 0]
-    irregular |= ~np.isfinite(np.take_along_axis(qual, best[None], axis=0)[0])
-    kbest = np.array([o[0] for o in pc.others])[best]
-    cchi = np.array([math.cos(o[5]) for o in pc.others])[best]
-    schi = np.array([math.sin(o[5]) for o in pc.others])[best]
+    cols = np.arange(M)
+    irregular |= ~np.isfinite(qual[best, cols])
+    G_, H_, ratio = G_[best, cols], H_[best, cols], ratio[best, cols]
+    kbest = fc.ks[best]
+    cchi, schi = fc.cchi[best], fc.schi[best]
     s = np.sqrt(np.maximum(0.0, 1.0 - ratio * ratio))
-    with np.errstate(divide="ignore"):
-        cond = 1.0 / s
+    cond = 1.0 / s
     irregular |= ~(cond <= Mth.ROOT_COND_LIMIT)
     # phi = atan2(H, G) - chi +- acos(ratio), as cos / sin by the angle-sum identities
     rinv = 1.0 / np.sqrt(G_ * G_ + H_ * H_)
@@ -1251,38 +1300,43 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
     cp = np.concatenate([cbr - sbs, cbr + sbs]).reshape(2, M)
     sp = np.concatenate([sbr + cbs, sbr - cbs]).reshape(2, M)
     # R_rc = e_r f_c + cos(phi) (g_r g_c + h_r h_c) + sin(phi) (h_r g_c - g_r h_c); p = Mid - R m
-    fc, gc, hc = pc.f, pc.g, pc.h
+    f3, g3, h3 = pc.f, pc.g, pc.h
     m0, m1, m2 = pc.m
-    fm, gm, hm = fc[0] * m0 + fc[1] * m1 + fc[2] * m2, gc[0] * m0 + gc[1] * m1 + gc[2] * m2, hc[0] * m0 + hc[1] * m1 + hc[2] * m2
+    fm, gm, hm = f3[0] * m0 + f3[1] * m1 + f3[2] * m2, g3[0] * m0 + g3[1] * m1 + g3[2] * m2, h3[0] * m0 + h3[1] * m1 + h3[2] * m2
     er, gr, hr, mid = (ex, ey, ez), (gx, gy, gz), (hx, hy, hz), (mx, my, mz)
     X2 = np.empty((_POSE, 2, M))  # both candidates: slot 0 = base + half, slot 1 = base - half
     for r in range(3):
         X2[r] = (mid[r] - fm * er[r]) - cp * (gm * gr[r] + hm * hr[r]) - sp * (gm * hr[r] - hm * gr[r])
-        for c in range(3):
-            o = X2[3 + 3 * r + c]
-            np.multiply(cp, gr[r] * gc[c] + hr[r] * hc[c], out=o)
-            o += sp * (hr[r] * gc[c] - gr[r] * hc[c])
-            o += er[r] * fc[c]
-    # --- gate (solving._gated): the lengths the closed form did not use, both candidates at once
+        for c_ in range(3):
+            o = X2[3 + 3 * r + c_]
+            np.multiply(cp, gr[r] * g3[c_] + hr[r] * h3[c_], out=o)
+            o += sp * (hr[r] * g3[c_] - gr[r] * h3[c_])
+            o += er[r] * f3[c_]
+    # --- gate (solving._gated): the lengths the closed form did not use, (no, 2, M) at once
     kappa = 5.0 * np.maximum(1.0, cond)
     sig_e = kappa / C.wE
     Lmax = np.maximum(np.maximum(Lc[0], Lc[1]), np.maximum(np.maximum(Lc[2], Lc[3]), np.maximum(Lc[4], Lc[5])))
     lim = S.GATE * (3.0 / C.wL + Lmax * sig_e) * C.wL
-    Xf = X2.reshape(_POSE, 2 * M)
-    px, py, pz = X2[0], X2[1], X2[2]
-    gated = np.zeros((2, M), dtype=bool)
-    rr = np.zeros((2, M))
-    for k, *_ in pc.others:
-        (ax, ay, az), (bx, by, bz) = C.a[k], C.b[k]
-        dx = px + (X2[3] * bx + X2[4] * by + X2[5] * bz) - ax
-        dy = py + (X2[6] * bx + X2[7] * by + X2[8] * bz) - ay
-        dz = pz + (X2[9] * bx + X2[10] * by + X2[11] * bz) - az
-        r = Lc[k] - np.sqrt(dx * dx + dy * dy + dz * dz)
-        r *= C.wL
-        r[:, kbest == k] = 0.0  # the leg the closed form used
-        gated |= np.abs(r) > lim
-        r *= r
-        rr += r
+    Bk = fc.Bk4
+    dd = None
+    for r in range(3):
+        q = X2[3 + 3 * r] * Bk[0]
+        q += X2[4 + 3 * r] * Bk[1]
+        q += X2[5 + 3 * r] * Bk[2]
+        q += X2[r]
+        q -= fc.Ak4[r]
+        q *= q
+        if dd is None:
+            dd = q
+        else:
+            dd += q
+    np.sqrt(dd, out=dd)
+    rk = rho[:, None, :] - dd  # (no, 2, M)
+    rk *= C.wL
+    rk[:, :, :] *= (kbest != fc.ks[:, None])[:, None, :]  # the leg the closed form used: residual 0
+    gated = np.any(np.abs(rk) > lim, axis=0)
+    rk *= rk
+    rr = rk.sum(axis=0)
     ga, gb = gated[0], gated[1]
     rra, rrb = rr[0], rr[1]
     both = ga & gb
@@ -1291,22 +1345,22 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
     gb = np.where(both, rra <= rrb, gb)
     # --- linearise: set 1 = each row's first kept candidate, set 2 = the b of rows keeping both
     X1 = np.where(ga, X2[:, 1], X2[:, 0])
-    l1 = _lin_f(C, i, j, meas, X1)
+    l1 = _lin_s(C, fc, meas, X1)
     two = np.nonzero(~ga & ~gb)[0]
-    l2 = _lin_f(C, i, j, meas[:, two], X2[:, 1][:, two]) if two.size else None
-    # candidate a's and b's scores: rr if the step leaves the branch, else chi2_lin; a gated one: its raw rr
+    l2 = _lin_s(C, fc, meas[:, two], X2[:, 1][:, two]) if two.size else None
+    # scores: rr if the step leaves the branch, else chi2_lin; a gated candidate: its raw rr
     dpx, dpy, dpz = X2[0, 0] - X2[0, 1], X2[1, 0] - X2[1, 1], X2[2, 0] - X2[2, 1]
     rad = np.minimum(S.MAX_MOVE, 0.5 * np.sqrt(dpx * dpx + dpy * dpy + dpz * dpz))
-    lb = rad < S.MAX_MOVE  # only a lower bound of the radius: exact needed if a step exceeds it
+    lb = rad < S.MAX_MOVE  # only a lower bound of the radius: the exact one is needed if a step exceeds it
     step1 = l1["step"]
     irregular |= ~l1["ok"] | (lb & (step1 > rad))
     score1 = np.where(step1 > rad, l1["rr"], l1["chi2"])
     sa = np.where(ga, rra, score1)  # a kept -> a is in set 1
     sb = np.where(ga, score1, rrb)  # a gated -> b is in set 1 (b kept)
     if l2 is not None:
-        st2 = l2["step"]
-        irregular[two] |= ~l2["ok"] | (lb[two] & (st2 > rad[two]))
-        sb[two] = np.where(st2 > rad[two], l2["rr"], l2["chi2"])
+        st2, rad2 = l2["step"], rad[two]
+        irregular[two] |= ~l2["ok"] | (lb[two] & (st2 > rad2))
+        sb[two] = np.where(st2 > rad2, l2["rr"], l2["chi2"])
     pick_b = sb < sa
     runner = np.where(pick_b, sa, sb)
     dof = 6 + 4 - 6
@@ -1324,7 +1378,7 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
         b_dx[:, two[f2]] = l2["dx"][:, f2]
         b_chi2[two[f2]] = l2["chi2"][f2]
     if refine:
-        X = Xbest.copy()
+        X = Xbest
         its = np.zeros(M, dtype=np.int64)
         acc = np.zeros(M)
         rho_min = np.maximum(1e-3, np.minimum(np.minimum(np.minimum(Lc[0], Lc[1]), np.minimum(Lc[2], Lc[3])), np.minimum(Lc[4], Lc[5])))
@@ -1332,8 +1386,7 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
         a = None  # active rows: None = all
         dx = b_dx
         for it in range(max_iter):
-            Xa = X if a is None else X[:, a]
-            Xn = _rotate_left_f(dx, Xa)
+            Xn = _rotate_left_f(dx, X if a is None else X[:, a])
             s = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2] + e2 * (dx[3] * dx[3] + dx[4] * dx[4] + dx[5] * dx[5])
             np.sqrt(s, out=s)
             if a is None:
@@ -1352,21 +1405,22 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
                 cont = a[~stop]
             if cont.size == 0 or it == max_iter - 1:
                 break
-            nl = _lin_f(C, i, j, meas[:, cont], X[:, cont])
+            nl = _lin_s(C, fc, meas[:, cont], X[:, cont])
             # a singular system mid-way keeps the current pose (as the single form)
             okc = nl["ok"]
             a = cont[okc]
             dx = nl["dx"][:, okc]
             if a.size == 0:
                 break
-        chi2 = np.einsum("nm,nm->m", *(2 * [_lin_f(C, i, j, meas, X, full=False)["res"]]))
+        res = _lin_s(C, fc, meas, X, full=False)["res"]
+        chi2 = np.einsum("nm,nm->m", res, res)
         kept = np.ones(M, dtype=bool)
     else:
         X = Xbest
         its = np.zeros(M, dtype=np.int64)
         kept = np.zeros(M, dtype=bool)
         chi2 = b_chi2
-    irregular |= chi2 > T  # inconsistent: the w-test of the general path names the worst sensor
+    irregular |= chi2 > T  # inconsistent: the general path's w-test names the worst sensor
     return {
         "X": X, "Xalt": Xalt, "status": np.where(ambiguous, AMBIGUOUS, UNIQUE).astype(np.int8), "cost": chi2 / dof,
         "iterations": its, "refined": kept, "condition": cond, "irregular": irregular,
@@ -1492,10 +1546,10 @@ def solve_batch(
     )  # fmt: skip
     h1 = np.isfinite(T1)
     h2 = np.isfinite(T2)
-    code = (h1.astype(np.int64) @ (1 << np.arange(6))) + (h2.astype(np.int64) @ (1 << np.arange(6, 12)))
-    if N == 0 or np.all(code == code[0]):
-        keys, inverse = code[:1], np.zeros(N, dtype=np.intp)
+    if N == 0 or (np.all(h1 == h1[0]) and np.all(h2 == h2[0])):  # one sensor pattern (the common case)
+        keys, inverse = np.zeros(1), np.zeros(N, dtype=np.intp)
     else:
+        code = (h1.astype(np.int64) @ (1 << np.arange(6))) + (h2.astype(np.int64) @ (1 << np.arange(6, 12)))
         keys, inverse = np.unique(code, return_inverse=True)
     chunks = []
     for gk in range(keys.shape[0]):
@@ -1594,7 +1648,7 @@ def _solve_chunk(
         _put(out.n_candidates, rows, 2)
         cond[lr] = vals["condition"]
         live = live[irr]  # the rest: the general path
-    meas = _measured(lay, Lg, Pg, T1g, T2g)
+    meas = _measured(lay, Lg, Pg, T1g, T2g) if live.size or meth == "lengths_only" else None
     if meth == "lengths_only":
         _batch_newton(C, geometry, lay, meas, prior, idx, live, fail, msg, cond, out, tol=S.NEWTON_TOL)
     elif live.size:
@@ -1661,6 +1715,13 @@ def _obs_from_row(L: Array, t1: Array, t2: Array, P: Array, npg: int) -> K.Obs:
 
 def _ranges_b(C: K.Consts, L: Array, T1: Array, T2: Array, P: Array, has_t1: list[bool], has_t2: list[bool], fail: np.ndarray, msg: np.ndarray) -> None:
     allL = np.concatenate([L, P], axis=1)
+    # one whole-block test first: rows out of range are rare, the per-column pass below names them
+    lo = np.array([r[0] for r in C.len_range[: allL.shape[1]]])
+    hi = np.array([r[1] for r in C.len_range[: allL.shape[1]]])
+    bad = ~((allL >= lo) & (allL <= hi))
+    enc = [(T1[:, i], C.t1_range[i]) for i in range(6) if has_t1[i]] + [(T2[:, i], C.t2_range[i]) for i in range(6) if has_t2[i]]
+    if not np.any(bad) and all(np.all((col >= lo_) & (col <= hi_)) for col, (lo_, hi_) in enc):
+        return
     for k in range(allL.shape[1]):
         lo, hi = C.len_range[k]
         out = ~((allL[:, k] >= lo) & (allL[:, k] <= hi)) & (fail == OK)
