@@ -1206,8 +1206,15 @@ def _rotate_left_f(d: Array, X: Array) -> Array:
     th2 = d0 * d0 + d1 * d1 + d2 * d2
     small = th2 < 1e-16
     th = np.sqrt(np.where(small, 1.0, th2))
-    a = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
-    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
+    # sin(th) / th and (1 - cos(th)) / th^2 from u = tan(th / 2) (vectorised, unlike np.sin / np.cos):
+    # sin = 2u / (1 + u^2), 1 - cos = 2u^2 / (1 + u^2), the latter without the cancellation of 1 - cos
+    u = np.tan(0.5 * th)
+    w = 2.0 / (1.0 + u * u)
+    w /= th
+    a = np.where(small, 1.0 - th2 / 6.0, w * u)
+    w *= u * u
+    w /= th
+    b = np.where(small, 0.5 - th2 / 24.0, w)
     q = (
         (1.0 - b * (d1 * d1 + d2 * d2), -a * d2 + b * d0 * d1, a * d1 + b * d0 * d2),
         (a * d2 + b * d0 * d1, 1.0 - b * (d0 * d0 + d2 * d2), -a * d0 + b * d1 * d2),

@@ -12,14 +12,18 @@ Figures (see daemon/cli_bench.py for the format):
 - ``Newton / four_angles refined``: ratio of the two medians, same run.
 - ``batch four_angles ...`` (poses/s): :func:`solve_batch` on N noisy samples,
   closed form only and refined, beside ``batch lengths_only Newton, warm
-  start`` on the same samples.
+  start`` on the same samples.  The two plain figures use solve_batch's
+  default ``threads``; the ``..., N thread(s)`` figures the other setting
+  (1, or one per core), measured in the same alternating rounds.
 Every closed-form figure names its Newton baseline (``baseline`` key, same
 geometry, same run), so ``hexapose bench`` prints the speed ratio beside it.
 """
 
 from __future__ import annotations
 
+import inspect
 import math
+import os
 import time
 from typing import Any
 
@@ -120,14 +124,26 @@ def run(quick: bool) -> list[dict[str, Any]]:
     t1 = np.full((nb, 6), np.nan)
     t2 = np.full((nb, 6), np.nan)
     t1[:, :2], t2[:, :2] = rd["t1"][:, :2], rd["t2"][:, :2]
-    for refine, label in ((False, "closed form only"), (True, "refined")):
-        best = math.inf
-        for _ in range(1 if quick else 3):
+    # solve_batch's default thread count first (the figures named by the issue), then the
+    # other setting (1 thread or one per core) for comparison; runs alternate so that a
+    # change of machine load hits every setting alike
+    default_threads = inspect.signature(solve_batch).parameters["threads"].default
+    cores = os.cpu_count() or 1
+    runs = [(False, "closed form only", None), (True, "refined", None)]
+    if cores > 1:
+        other = cores if default_threads == 1 else 1
+        runs += [(False, f"closed form only, {other} thread{'s' if other > 1 else ''}", other), (True, f"refined, {other} thread{'s' if other > 1 else ''}", other)]
+    best = [math.inf] * len(runs)
+    for _ in range(1 if quick else 3):
+        for k, (refine, _label, threads) in enumerate(runs):
+            kw = {} if threads is None else {"threads": threads}
             t0 = time.perf_counter()
-            solve_batch(general, rd["lengths"], t1, t2, method="four_angles", refine=refine)
-            best = min(best, time.perf_counter() - t0)
-        rate = nb / best
-        figs.append({"name": f"batch four_angles {label}", "unit": "poses/s", "median": rate, "p99": rate, "n": nb, "target": ">= 1e6" if not refine else "", "note": "best of 3 runs", "baseline": "batch lengths_only Newton, warm start"})
+            solve_batch(general, rd["lengths"], t1, t2, method="four_angles", refine=refine, **kw)
+            best[k] = min(best[k], time.perf_counter() - t0)
+    for (refine, label, threads), b in zip(runs, best):
+        rate = nb / b
+        nt = default_threads if threads is None else threads
+        figs.append({"name": f"batch four_angles {label}", "unit": "poses/s", "median": rate, "p99": rate, "n": nb, "target": ">= 1e6" if not refine and threads is None else "", "note": f"best of 3 runs; threads={nt if nt is not None else cores}", "baseline": "batch lengths_only Newton, warm start"})
     # The batch Newton baseline on the same samples: each warm-started from its
     # true pose moved by one 1 kHz step (0.1 mm, 1 mrad), as a tracking loop would be.
     from .accuracy import perturb_poses
