@@ -36,6 +36,8 @@ from .rotation import Array, matrix_to_quat, quat_to_matrix
 UNIQUE, AMBIGUOUS, DEGENERATE, INCONSISTENT, NO_SOLUTION = 0, 1, 2, 3, 4
 CHUNK = 4096
 """Rows solved per vectorised pass: small enough that the temporaries stay in cache."""
+FAST_CHUNK = 8192
+"""Rows per pass of the four_angles fast path (fewer temporaries per row; measured best of 2k..16k)."""
 OK = -1
 
 
@@ -1086,43 +1088,52 @@ def _chol6(N: Array, g: Array) -> tuple[Array, Array]:
     """Component-major 6x6 Cholesky solve N x = g for K systems at once: x (6, K), ok (K,).
 
     N (6, 6, K): only the upper triangle N[a, b], b >= a, is read.  Same
-    algorithm and singularity test as kernel.solve_normal / _chol_solve_T
-    (a pivot <= 1e-14 x the largest diagonal entry: not ok); the inner sums
-    are einsums over the stacked factor, so a column of the factor costs a
-    handful of numpy calls instead of one per entry.
+    algorithm, order of operations and singularity test as _chol_solve_T /
+    kernel.solve_normal (a pivot <= 1e-14 x the largest diagonal entry: not
+    ok), written as in-place whole-column operations with one scratch column
+    (no temporaries, no copies of the factor).
     """
     K_ = N.shape[2]
-    diag = N[np.arange(6), np.arange(6)]  # (6, K)
-    tol = diag.max(axis=0)
+    tol = np.maximum(np.maximum(np.maximum(N[0, 0], N[1, 1]), np.maximum(N[2, 2], N[3, 3])), np.maximum(N[4, 4], N[5, 5]))
     tol *= 1e-14
-    Lt = np.empty((6, 6, K_))  # Lt[j, i] = L[i, j] (transposed: column j of L is the contiguous block Lt[j, j:])
+    Lc = np.empty((6, 6, K_))  # Lc[i, j] = L[i, j], lower triangle
     inv = np.empty((6, K_))
     ok = np.ones(K_, dtype=bool)
+    tmp = np.empty(K_)
     for j in range(6):
-        if j:
-            s = diag[j] - np.einsum("km,km->m", Lt[:j, j], Lt[:j, j])
-        else:
-            s = diag[0].copy()
+        s = Lc[j, j]
+        s[:] = N[j, j]
+        for k in range(j):
+            np.multiply(Lc[j, k], Lc[j, k], out=tmp)
+            s -= tmp
         ok &= s > tol
-        d = np.sqrt(np.where(s > 0, s, 1.0))
-        Lt[j, j] = d
-        np.divide(1.0, d, out=inv[j])
-        if j < 5:
-            if j:
-                t = N[j, j + 1 :] - np.einsum("kim,km->im", Lt[:j, j + 1 :], Lt[:j, j])
-            else:
-                t = N[0, 1:]
-            np.multiply(t, inv[j], out=Lt[j, j + 1 :])
+        s[~(s > 0)] = 1.0  # a failed pivot: any positive value (the row is not ok)
+        np.sqrt(s, out=s)
+        ij = inv[j]
+        np.divide(1.0, s, out=ij)
+        for i in range(j + 1, 6):
+            t = Lc[i, j]
+            t[:] = N[j, i]
+            for k in range(j):
+                np.multiply(Lc[i, k], Lc[j, k], out=tmp)
+                t -= tmp
+            t *= ij
     y = np.empty((6, K_))
-    np.multiply(g[0], inv[0], out=y[0])
-    for i in range(1, 6):
-        t = g[i] - np.einsum("km,km->m", Lt[:i, i], y[:i])
-        np.multiply(t, inv[i], out=y[i])
+    for i in range(6):
+        t = y[i]
+        t[:] = g[i]
+        for k in range(i):
+            np.multiply(Lc[i, k], y[k], out=tmp)
+            t -= tmp
+        t *= inv[i]
     x = np.empty((6, K_))
-    np.multiply(y[5], inv[5], out=x[5])
-    for i in range(4, -1, -1):
-        t = y[i] - np.einsum("km,km->m", Lt[i, i + 1 :], x[i + 1 :])
-        np.multiply(t, inv[i], out=x[i])
+    for i in range(5, -1, -1):
+        t = x[i]
+        t[:] = y[i]
+        for k in range(i + 1, 6):
+            np.multiply(Lc[k, i], x[k], out=tmp)
+            t -= tmp
+        t *= inv[i]
     return x, ok
 
 
@@ -1560,8 +1571,9 @@ def solve_batch(
         keys, inverse = np.unique(code, return_inverse=True)
     chunks = []
     for gk in range(keys.shape[0]):
-        members = np.nonzero(inverse == gk)[0]
-        chunks.extend(members[c : c + CHUNK] for c in range(0, members.size, CHUNK))
+        members = np.arange(N) if keys.shape[0] == 1 else np.nonzero(inverse == gk)[0]
+        size = FAST_CHUNK if _fast_group(C, geometry, L, T1, T2, P, h1, h2, npg, method, legs, members[0], residuals) else CHUNK
+        chunks.extend(members[c : c + size] for c in range(0, members.size, size))
     res_arr = None
     if residuals and keys.shape[0] == 1 and N:
         lay0 = _Layout(C, h1[0].tolist(), h2[0].tolist(), P.shape[1])
@@ -1582,6 +1594,14 @@ def solve_batch(
     if res_arr is not None:
         out.residuals = res_arr  # type: ignore[attr-defined]
     return out
+
+
+def _fast_group(C: K.Consts, geometry: Geometry, L: Array, T1: Array, T2: Array, P: Array, h1: np.ndarray, h2: np.ndarray, npg: int, method: str, legs: Sequence[int] | None, r: int, residuals: bool) -> bool:
+    """Whether the sensor pattern of row r goes through the four_angles fast path (it then gets FAST_CHUNK rows per chunk)."""
+    if residuals or method not in ("auto", "four_angles"):
+        return False
+    meth, legs0, why = S._resolve(geometry, C, _obs_from_row(L[r], T1[r], T2[r], P[r], npg), method, legs)
+    return meth == "four_angles" and not why and _fast_ok(C, _Layout(C, h1[r].tolist(), h2[r].tolist(), P.shape[1]), legs0[0], legs0[1])  # type: ignore[index]
 
 
 def _threads(threads: int | None, n_chunks: int) -> int:

@@ -129,10 +129,10 @@ def test_batch_quaternion_matches_matrix_to_quat_on_every_branch() -> None:
 @pytest.mark.parametrize("method", ["four_angles", "six_angles"])
 def test_batch_threads_give_identical_results(method: str) -> None:
     """Chunks solved on 2 threads: every output bit-identical to 1 thread (several chunks, clean and faulty rows)."""
-    from hexapose.solvers.batch import CHUNK
+    from hexapose.solvers.batch import CHUNK, FAST_CHUNK
 
     g = Geometry.example("general-6-6")
-    n = 2 * CHUNK + 500
+    n = 2 * max(CHUNK, FAST_CHUNK) + 500
     pos, q = workspace_poses(g, n, seed=11)
     exact = inverse_kinematics_batch(g, pos, q)
     rng = np.random.default_rng(5)
