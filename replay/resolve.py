@@ -17,10 +17,7 @@
 
 from __future__ import annotations
 
-import itertools
 import math
-import re
-from bisect import bisect_right
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
@@ -31,6 +28,7 @@ from hexapose.solvers.errors import HexaposeError
 from . import format as fmt
 from .batchdecode import Decoded, decode_frames
 from .logread import Log
+from .recorded import RecordedSolves, recorded_solves
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 
@@ -82,9 +80,10 @@ class Replayed:
     position (N, 3) m, quaternion (N, 4) (w, x, y, z): the re-solved pose of each
         set (NaN rows: none); status: (N,) status names; methods: (N,) method names.
     method, legs, refine: what was asked for; batch: solve_batch was used.
-    matched: (set index, recorded solution record) of each tick the daemon solved
-        that was found among the rebuilt sets (the record holds at least "sample",
-        "status" and "solution" {"status", "method", "pose"}).
+    recorded: the log's fresh solves (columns); match_set[j], match_rec[j]: the
+        rebuilt set and the recorded solve of the j-th pair found.
+    matched (property): the same pairs as (set index, recorded solution record),
+        the record holding "sample", "fresh" and "solution" {"status", "method", "pose"}.
     unmatched: recorded solves with no rebuilt set (should be 0).
     inputs_identical: every matched set has exactly the recorded values (None: not checked).
     decoded_frames, rejects: decode figures.  assembler: "fast" (whole-array, a
@@ -100,7 +99,9 @@ class Replayed:
     legs: tuple[int, ...]
     refine: bool
     batch: bool = False
-    matched: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
+    match_set: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    match_rec: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    recorded: RecordedSolves | None = None
     unmatched: int = 0
     inputs_identical: bool | None = True
     decoded_frames: int = 0
@@ -115,32 +116,32 @@ class Replayed:
             return None
         return Pose(self.position[i], self.quaternion[i])
 
+    @property
+    def matched(self) -> list[tuple[int, dict[str, Any]]]:
+        rec = self.recorded
+        if rec is None:
+            return []
+        return [(i, rec.record(k)) for i, k in zip(self.match_set.tolist(), self.match_rec.tolist())]
+
     def differences(self) -> dict[str, Any]:
         """Largest |replayed - recorded| per axis (m; rad for roll/pitch/yaw), the largest
         rotation angle between the two (rad), and status agreement, over matched ticks
         where both have a pose."""
         worst = dict.fromkeys(AXES, 0.0)
-        rows, rec_p, rec_q = [], [], []
-        same = differs = 0
-        for i, rec in self.matched:
-            sol = rec.get("solution") or {}
-            if self.status[i] == sol.get("status", rec.get("status")):
-                same += 1
-            else:
-                differs += 1
-            pose = sol.get("pose")
-            if pose is None or not np.all(np.isfinite(self.position[i])):
-                continue
-            rows.append(i)
-            rec_p.append(pose["position"])
-            rec_q.append(pose["quaternion"])
+        rec = self.recorded
         angle = 0.0
-        if rows:
+        if rec is None or not len(self.match_set):
+            return {"per_axis": worst, "angle": angle, "compared": 0, "same_status": 0, "status_differs": 0}
+        si, ri = self.match_set, self.match_rec
+        same_arr = np.asarray(self.status, dtype=object)[si] == np.asarray(rec.status, dtype=object)[ri]
+        same = int(np.count_nonzero(same_arr))
+        both = rec.has_pose[ri] & np.all(np.isfinite(self.position[si]), axis=1)
+        idx, ridx = si[both], ri[both]
+        if len(idx):
             from hexapose.solvers.rotation import quat_to_matrix
 
-            idx = np.array(rows)
             P, Q = self.position[idx], self.quaternion[idx]
-            RP, RQ = np.array(rec_p, float), np.array(rec_q, float)
+            RP, RQ = rec.position[ridx], rec.quaternion[ridx]
             dp = np.abs(P - RP).max(axis=0)
             ra, rb = _rpy(quat_to_matrix(Q)), _rpy(quat_to_matrix(RQ))
             dr = np.abs(np.remainder(ra - rb + np.pi, 2 * np.pi) - np.pi).max(axis=0)
@@ -151,7 +152,7 @@ class Replayed:
             w = wa * wb + np.einsum("ij,ij->i", va, vb)
             v = wa[:, None] * vb - wb[:, None] * va - np.cross(va, vb)
             angle = float((2 * np.arctan2(np.linalg.norm(v, axis=1), np.abs(w))).max())
-        return {"per_axis": worst, "angle": angle, "compared": len(rows), "same_status": same, "status_differs": differs}
+        return {"per_axis": worst, "angle": angle, "compared": int(len(idx)), "same_status": same, "status_differs": int(len(si) - same)}
 
 
 def _rpy(R: np.ndarray) -> np.ndarray:
@@ -394,157 +395,71 @@ def resolve(
     sets, dec, how = rebuild_sets(log, codec, required_names(g, legs), progress=progress, fast=fast)
     P, Q, statuses, methods, used_batch = solve_sets(g, sets, use_method, legs, refine, batch=batch)
     rep = Replayed(sets, P, Q, statuses, methods, use_method, legs, refine, batch=used_batch, decoded_frames=len(dec.index), rejects=dec.rejects, recorded_method=recorded_method, assembler=how)
-    _match(log, rep, check_inputs)
+    _match(log, rep, check_inputs, recorded_solves(log))
     return rep
 
 
-_SOLUTION_RE = re.compile(rb'"solution":\{"status":"(\w+)","method":(?:"(\w*)"|null),"pose":(?:null|\{"position":\[([^\]]*)\],"quaternion":\[([^\]]*)\]\})')
-HEAD = 1024
-SHORT = 256
-_SAMPLE_RE = re.compile(rb'"sample":(-?\d+|null)[,}]')
-_FRESH_RE = re.compile(rb'"fresh":(true|false)[,}]')
-
-
-def _solution_records(log: Log) -> list[tuple[int, dict[str, Any]]]:
-    """(log time, {"sample", "fresh", "solution": {"status", "method", "pose"}}) of the fresh solves.
-
-    The records of a chunk are joined into one newline-separated text (compact
-    JSON has no raw newline) and the few fields needed are cut out by regular
-    expressions run over that text once (key order of Solution.to_dict:
-    status, method, pose); a record of another shape is parsed with json.loads."""
-    import json
-
-    cid = log.channel_id(fmt.TOPIC_SOLUTION)
-    out: list[tuple[int, dict[str, Any]]] = []
-    if cid is None:
-        return out
-    for c in log.scan.chunks:
-        idx = c.index.get(cid)
-        if idx is None:
-            continue
-        data = log.scan.chunk_data(c)
-        mv = memoryview(data)
-        times = idx[:, 0].tolist()
-        offs = idx[:, 1].tolist()
-        raws = [data[o + 31 : o + 9 + int.from_bytes(mv[o + 1 : o + 9], "little")] for o in offs]
-        # everything needed sits in the first HEAD bytes of the daemon's record (the
-        # solver's candidates and residuals follow); a record cut short there simply
-        # does not match and goes to json.loads
-        blob = b"\n".join([r[:HEAD] for r in raws])
-        starts = list(itertools.accumulate((min(len(r), HEAD) + 1 for r in raws[:-1]), initial=0))
-        hit = np.zeros(len(raws), bool)
-        sample: dict[int, bytes] = {}
-        fresh: dict[int, bytes] = {}
-        # "sample" and "fresh" come first in the daemon's record: search the first bytes only
-        heads = b"\n".join([r[:SHORT] for r in raws])
-        hstarts = list(itertools.accumulate((min(len(r), SHORT) + 1 for r in raws[:-1]), initial=0))
-        for m in _SAMPLE_RE.finditer(heads):
-            sample.setdefault(bisect_right(hstarts, m.start()) - 1, m.group(1))
-        for m in _FRESH_RE.finditer(heads):
-            fresh.setdefault(bisect_right(hstarts, m.start()) - 1, m.group(1))
-        for m in _SOLUTION_RE.finditer(blob):
-            k = bisect_right(starts, m.start()) - 1
-            if hit[k] or k not in sample:
-                continue
-            hit[k] = True
-            if fresh.get(k, b"true") != b"true":
-                continue
-            g1, g3 = sample[k], m.group(3)
-            pose = None
-            if g3 is not None:
-                pose = {"position": [float(x) for x in g3.split(b",")], "quaternion": [float(x) for x in m.group(4).split(b",")]}
-            g2 = m.group(2)
-            out.append((times[k], {"sample": None if g1 == b"null" else int(g1), "fresh": True, "solution": {"status": m.group(1).decode(), "method": g2.decode() if g2 else None, "pose": pose}}))
-        for k in np.flatnonzero(~hit).tolist():
-            raw = raws[k]
-            if b'"solution":{' not in raw:
-                continue  # not a fresh solve (cached re-publish, stale, no data)
-            rec = json.loads(raw)
-            if rec.get("fresh", True) and rec.get("solution") is not None:
-                out.append((times[k], rec))
-    out.sort(key=lambda x: x[0])
-    return out
-
-
-_NOT_FRESH: dict[str, Any] = {}
-_SOL_KEY = b'"solution":{"status":"'
-
-
-def _fast_solution(raw: bytes) -> dict[str, Any] | None:
-    """The fields replay needs from one solution record, cut out with bytes.find
-    (the daemon's key order); _NOT_FRESH for a tick that solved nothing new;
-    None when the record does not have the expected shape (then json.loads)."""
-    j = raw.find(_SOL_KEY)
-    if j < 0:
-        return _NOT_FRESH if b'"solution"' not in raw else None
-    head = raw[:j]
-    if b'"fresh":false' in head:
-        return _NOT_FRESH
-    k = head.find(b'"sample":')
-    if k < 0:
-        return None
-    e = head.find(b",", k)
-    sv = head[k + 9 : e]
-    try:
-        sample = None if sv == b"null" else int(sv)
-        j += len(_SOL_KEY)
-        q = raw.index(b'"', j)
-        status = raw[j:q].decode()
-        m = raw.index(b'"method":', q)
-        if raw.startswith(b"null", m + 9):
-            method = None
-        else:
-            method = raw[m + 10 : raw.index(b'"', m + 10)].decode()
-        p = raw.index(b'"pose":', m)
-        if raw.startswith(b"null", p + 7):
-            pose = None
-        else:
-            a = raw.index(b"[", p)
-            b = raw.index(b"]", a)
-            c = raw.index(b"[", b)
-            d = raw.index(b"]", c)
-            pose = {"position": [float(x) for x in raw[a + 1 : b].split(b",")], "quaternion": [float(x) for x in raw[c + 1 : d].split(b",")]}
-    except ValueError:
-        return None
-    return {"sample": sample, "fresh": True, "solution": {"status": status, "method": method, "pose": pose}}
-
-
-def _match(log: Log, rep: Replayed, check_inputs: bool) -> None:
+def _match(log: Log, rep: Replayed, check_inputs: bool, rec: RecordedSolves) -> None:
     """Pair each recorded fresh solve with its rebuilt set.
 
     The daemon records, on a tick that solved a new set, the sample set (at log
     time = the set's newest receive time, ns) and then the tick's solution: the
     k-th sample-set record and the k-th fresh solution belong together.  The
     rebuilt set is found by (sample counter, newest receive time +-3 ns: the
-    daemon truncates float seconds to ns, the recorder rounds).
+    daemon truncates float seconds to ns, the recorder rounds), nearest time
+    first (0, -1, +1, -2, ...).
     """
-    by_key: dict[tuple[int, int], int] = {}
-    for i, key in enumerate(zip(rep.sets.sample.tolist(), rep.sets.newest_ns.tolist())):
-        by_key[key] = i
     ss_cid = log.channel_id(fmt.TOPIC_SAMPLE_SET)
-    ss_times = np.sort(log.scan.times(ss_cid)).tolist() if ss_cid is not None else []
-    fresh = _solution_records(log)
-    values: list[dict[str, Any]] | None = [r for _, r in log.json_messages(fmt.TOPIC_SAMPLE_SET)] if check_inputs else None
+    ss_times = np.sort(log.scan.times(ss_cid)) if ss_cid is not None else np.zeros(0, np.int64)
+    rep.recorded = rec
+    n = min(len(ss_times), len(rec))
+    found = _find_sets(rep.sets, rec.sample[:n], rec.has_sample[:n], ss_times[:n])
+    ok = found >= 0
+    rep.match_set = found[ok]
+    rep.match_rec = np.flatnonzero(ok)
+    rep.unmatched = int(n - ok.sum()) + abs(len(rec) - len(ss_times))
     if not check_inputs:
         rep.inputs_identical = None
-    for k, (t, (_, sol)) in enumerate(zip(ss_times, fresh)):
-        sample = sol.get("sample")
-        i = None
-        if sample is not None:
-            for dt in (0, -1, 1, -2, 2, -3, 3):
-                i = by_key.get((int(sample), int(t) + dt))
-                if i is not None:
-                    break
-        if i is None:
-            rep.unmatched += 1
-            continue
-        if values is not None:
-            ss = values[k]
-            if ss.get("sample") != sample or dict(ss.get("values", {})) != rep.sets[i].values:
-                rep.inputs_identical = False
-        rep.matched.append((i, sol))
-    if len(fresh) != len(ss_times):
-        rep.unmatched += abs(len(fresh) - len(ss_times))
+        return
+    values = [r for _, r in log.json_messages(fmt.TOPIC_SAMPLE_SET)]
+    for i, k in zip(rep.match_set.tolist(), rep.match_rec.tolist()):
+        ss = values[k]
+        if ss.get("sample") != int(rec.sample[k]) or dict(ss.get("values", {})) != rep.sets[i].values:
+            rep.inputs_identical = False
+
+
+def _find_sets(sets: SetTable, sample: np.ndarray, has_sample: np.ndarray, t_ns: np.ndarray) -> np.ndarray:
+    """Index of the rebuilt set with counter sample[k] and newest receive time t_ns[k] +-3 ns (-1: none).
+
+    Whole-array form of a dict {(sample, newest_ns): set index} looked up at
+    t, t-1, t+1, ..., t+3; a log whose rebuilt sets share a newest receive time
+    (not the daemon's: each set completes at its own newest frame) takes the dict."""
+    m = len(t_ns)
+    found = np.full(m, -1, np.int64)
+    if not m or not len(sets):
+        return found
+    order = np.argsort(sets.newest_ns, kind="stable")
+    ns = sets.newest_ns[order]
+    if len(ns) > 1 and np.any(ns[1:] == ns[:-1]):
+        by_key = {key: i for i, key in enumerate(zip(sets.sample.tolist(), sets.newest_ns.tolist()))}
+        for k, (s, h, t) in enumerate(zip(sample.tolist(), has_sample.tolist(), t_ns.tolist())):
+            if h:
+                for dt in (0, -1, 1, -2, 2, -3, 3):
+                    i = by_key.get((s, t + dt))
+                    if i is not None:
+                        found[k] = i
+                        break
+        return found
+    for dt in (0, -1, 1, -2, 2, -3, 3):
+        todo = np.flatnonzero((found < 0) & has_sample)
+        if not len(todo):
+            break
+        want = t_ns[todo] + dt
+        pos = np.minimum(np.searchsorted(ns, want), len(ns) - 1)
+        cand = order[pos]
+        hit = (ns[pos] == want) & (sets.sample[cand] == sample[todo])
+        found[todo[hit]] = cand[hit]
+    return found
 
 
 def check_method(method: str | None) -> None:

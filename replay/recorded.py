@@ -1,0 +1,213 @@
+"""The fresh solves a log recorded on /hexapose/solution, as numpy columns.
+
+``replay solve`` compares every re-solved pose with the recorded one, so it
+needs, for each tick that solved a new set, the sample counter and the
+solver's status, method and pose.  A 500 Hz log holds 500 such records per
+second of about 1.4 kB each (the solver's candidates and residuals follow the
+pose); ``json.loads`` on each would cost more than the re-solve itself.
+
+Fast path: the daemon writes every record with one key order
+(:meth:`hexapose.daemon.run.Daemon.solution_record`, then
+``Solution.to_dict``), so one compiled pattern, matched at each record's known
+start and bounded by its end (``pattern.match(chunk, start, end)``: it cannot
+run into the next record), cuts out the few fields needed; the floats of all
+poses are then parsed by one ``np.fromstring`` call (the same correctly rounded
+decimal -> double conversion as ``float``).  Any record of another shape
+(another writer, a future key order, NaN written as null) is parsed with
+``json.loads``: the result is the same, only slower.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from . import format as fmt
+
+#: One recorded solution record of the daemon's shape, up to the solver's pose.
+#: Groups: sample, fresh, solution status, solution method, position, quaternion.
+_RECORD_RE = re.compile(
+    rb'\{"timestamp":\{"sec":\d+,"nsec":\d+\},"tick":-?\d+,"sample":(-?\d+|null),'
+    rb'"status":"\w*","status_code":-?\d+,"valid":(?:true|false),"continuity":(?:true|false),"fresh":(true|false),'
+    rb'"pose":(?:null|\{"position":\[[^\]]*\],"quaternion":\[[^\]]*\]\}),'
+    rb'"solve_time_s":[^,]*,"latency_s":[^,]*,"age_s":[^,]*,'
+    rb'"solution":\{"status":"(\w+)","method":(?:"(\w*)"|null),"pose":(?:null|\{"position":\[([^\]]*)\],"quaternion":\[([^\]]*)\]\})'
+)
+
+_MSG_BODY = 31  # opcode (1) + record length (8) + channel id (2) + sequence (4) + log and publish time (8 + 8)
+
+
+@dataclass
+class RecordedSolves:
+    """The recorded fresh solves, in log-time order.
+
+    t_ns: (N,) int64 log time (ns).  sample: (N,) int64 sample counter, valid
+    where has_sample.  status: solver status names; method: method names (None
+    when not recorded).  position (N, 3) m and quaternion (N, 4) (w, x, y, z):
+    the solver's pose, NaN where has_pose is False.
+    """
+
+    t_ns: np.ndarray
+    sample: np.ndarray
+    has_sample: np.ndarray
+    status: list[str]
+    method: list[str | None]
+    position: np.ndarray
+    quaternion: np.ndarray
+    has_pose: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    def record(self, k: int) -> dict[str, Any]:
+        """Record k in the shape ``Replayed.matched`` documents: {"sample", "fresh", "solution": {"status", "method", "pose"}}."""
+        pose = None
+        if self.has_pose[k]:
+            pose = {"position": self.position[k].tolist(), "quaternion": self.quaternion[k].tolist()}
+        sample = int(self.sample[k]) if self.has_sample[k] else None
+        return {"sample": sample, "fresh": True, "solution": {"status": self.status[k], "method": self.method[k], "pose": pose}}
+
+
+def _floats(items: list[bytes], count: int) -> np.ndarray | None:
+    """`count` floats from comma-separated decimal texts, or None when a text is not plain numbers."""
+    if not items:
+        return np.zeros(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy warns (does not raise) on text it cannot read to the end
+        try:
+            out = np.fromstring(b",".join(items), dtype=np.float64, sep=",")
+        except (ValueError, DeprecationWarning):
+            return None
+    return out if len(out) == count else None
+
+
+def _pose_of(rec: dict[str, Any]) -> tuple[list[float], list[float]] | None:
+    pose = rec.get("pose")
+    if not pose:
+        return None
+    return [math_nan(v) for v in pose["position"]], [math_nan(v) for v in pose["quaternion"]]
+
+
+def math_nan(v: Any) -> float:
+    """A JSON number, or NaN for null (a non-finite value written by :func:`hexapose.replay.format.dumps`)."""
+    return float("nan") if v is None or v == b"null" else float(v)
+
+
+def _names(items: tuple[bytes | None, ...]) -> list[str | None]:
+    """bytes -> str for a column of a few distinct names (decoded once each)."""
+    table = {x: (x.decode() if x is not None else None) for x in set(items)}
+    return [table[x] for x in items]
+
+
+def _parse_poses(texts: list[bytes], width: int) -> np.ndarray:
+    """(n, width) floats of n comma-separated texts (NaN rows: not `width` plain numbers)."""
+    flat = _floats(texts, width * len(texts))
+    if flat is not None:
+        return flat.reshape(-1, width)
+    out = np.full((len(texts), width), np.nan)
+    for k, text in enumerate(texts):
+        vals = text.split(b",")
+        if len(vals) == width:
+            out[k] = [math_nan(v) for v in vals]
+    return out
+
+
+def recorded_solves(log: Any) -> RecordedSolves:
+    """Every fresh solve of the log's /hexapose/solution topic (see the module docstring)."""
+    cid = log.channel_id(fmt.TOPIC_SOLUTION)
+    m_times: list[int] = []  # records cut out by the pattern: log time, groups
+    m_groups: list[tuple[Any, ...]] = []
+    j_rows: list[tuple[int, dict[str, Any]]] = []  # records parsed by json.loads: log time, record
+    j_seq: list[int] = []  # place of each record of another shape among all records read (ties in time keep file order)
+    if cid is not None:
+        match = _RECORD_RE.match
+        for c in log.scan.chunks:
+            idx = c.index.get(cid)
+            if idx is None or not len(idx):
+                continue
+            data = log.scan.chunk_data(c)
+            offs = idx[:, 1].astype(np.int64)
+            raw = np.frombuffer(data, np.uint8)
+            lens = raw[offs[:, None] + 1 + np.arange(8)[None, :]].copy().view("<u8").ravel().astype(np.int64)
+            starts = (offs + _MSG_BODY).tolist()
+            ends = (offs + 9 + lens).tolist()
+            times = idx[:, 0].astype(np.int64).tolist()
+            found = [match(data, s, e) for s, e in zip(starts, ends)]
+            for t, m, s, e in zip(times, found, starts, ends):
+                if m is not None:
+                    m_times.append(t)
+                    m_groups.append(m.groups())
+                    continue
+                body = data[s:e]
+                if b'"solution":{' not in body:
+                    continue  # not a fresh solve (cached re-publish, stale, no data)
+                rec = json.loads(body)
+                if rec.get("fresh", True) and rec.get("solution") is not None:
+                    j_seq.append(len(m_times) + len(j_rows))
+                    j_rows.append((t, rec))
+    # pattern rows, whole columns at once
+    if m_groups:
+        g_sample, g_fresh, g_status, g_method, g_pos, g_quat = zip(*m_groups)
+        fresh = np.array(g_fresh) == b"true"
+        seq = np.arange(len(m_groups), dtype=np.int64)
+        if j_seq:  # the pattern rows' places among all rows read
+            js_arr = np.asarray(j_seq, np.int64) - np.arange(len(j_seq))  # pattern rows read before each json row
+            seq += np.searchsorted(js_arr, seq, side="right")
+        s_arr = np.array(g_sample)
+        has_sample = s_arr != b"null"
+        sample = np.where(has_sample, s_arr, b"-1").astype(np.int64)
+        t_ns = np.asarray(m_times, np.int64)
+        statuses: list[str | None] = _names(g_status)
+        methods = _names(g_method)
+        has_pose = np.array([p is not None for p in g_pos], bool)
+        P = np.full((len(t_ns), 3), np.nan)
+        Q = np.full((len(t_ns), 4), np.nan)
+        if has_pose.all():
+            P, Q = _parse_poses(list(g_pos), 3), _parse_poses(list(g_quat), 4)
+        elif has_pose.any():
+            w = np.flatnonzero(has_pose).tolist()
+            P[w] = _parse_poses([g_pos[k] for k in w], 3)
+            Q[w] = _parse_poses([g_quat[k] for k in w], 4)
+        if not fresh.all():
+            keep = np.flatnonzero(fresh)
+            kl = keep.tolist()
+            t_ns, sample, has_sample, P, Q, has_pose, seq = t_ns[keep], sample[keep], has_sample[keep], P[keep], Q[keep], has_pose[keep], seq[keep]
+            statuses, methods = [statuses[k] for k in kl], [methods[k] for k in kl]
+    else:
+        t_ns, sample, has_sample, has_pose, seq = np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, np.int64)
+        P, Q, statuses, methods = np.zeros((0, 3)), np.zeros((0, 4)), [], []
+    if j_rows:  # records of another shape, then everything in log-time order
+        jt, js, jh, jst, jm, jP, jQ, jp = [], [], [], [], [], [], [], []
+        for t, rec in j_rows:
+            sol = rec["solution"]
+            sm = rec.get("sample")
+            pose = _pose_of(sol)
+            jt.append(t)
+            js.append(-1 if sm is None else int(sm))
+            jh.append(sm is not None)
+            jst.append(sol.get("status", rec.get("status")))
+            jm.append(sol.get("method"))
+            jp.append(pose is not None)
+            jP.append(pose[0] if pose else [math.nan] * 3)
+            jQ.append(pose[1] if pose else [math.nan] * 4)
+        t_ns = np.concatenate([t_ns, np.asarray(jt, np.int64)])
+        seq = np.concatenate([seq, np.asarray(j_seq, np.int64)])
+        sample = np.concatenate([sample, np.asarray(js, np.int64)])
+        has_sample = np.concatenate([has_sample, np.asarray(jh, bool)])
+        has_pose = np.concatenate([has_pose, np.asarray(jp, bool)])
+        P = np.concatenate([P, np.asarray(jP, float).reshape(-1, 3)])
+        Q = np.concatenate([Q, np.asarray(jQ, float).reshape(-1, 4)])
+        statuses, methods = statuses + jst, methods + jm
+    order = np.lexsort((seq, t_ns))
+    if len(order) and np.any(order != np.arange(len(order))):
+        ol = order.tolist()
+        statuses = [statuses[i] for i in ol]
+        methods = [methods[i] for i in ol]
+        t_ns, sample, has_sample, P, Q, has_pose = t_ns[order], sample[order], has_sample[order], P[order], Q[order], has_pose[order]
+    return RecordedSolves(t_ns, sample, has_sample, statuses, methods, P, Q, has_pose)  # type: ignore[arg-type]

@@ -1,0 +1,165 @@
+"""Reading back the recorded solves: the pattern fast path equals json.loads on every record."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hexapose.replay import format as fmt
+from hexapose.replay import recorded as R
+from hexapose.replay.logread import Log
+from hexapose.replay.recorder import Recorder
+from hexapose.replay.resolve import SetTable, _find_sets
+from hexapose.replay.synth import make_log
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object, list]:
+    return make_log(tmp_path_factory.mktemp("log"), seconds=0.5, rate=500, seed=5)
+
+
+def _reference(log: Log) -> list[tuple[int, dict]]:
+    """What the recorded solves are by definition: json.loads of every fresh record, in log-time order."""
+    out = []
+    for t, rec in log.json_messages(fmt.TOPIC_SOLUTION):
+        if rec.get("fresh", True) and rec.get("solution") is not None:
+            out.append((t, rec))
+    return out
+
+
+def _check(rs: R.RecordedSolves, ref: list[tuple[int, dict]]) -> None:
+    assert len(rs) == len(ref)
+    assert rs.t_ns.tolist() == [t for t, _ in ref]
+    for k, (_, rec) in enumerate(ref):
+        sol = rec["solution"]
+        assert bool(rs.has_sample[k]) == (rec.get("sample") is not None)
+        if rec.get("sample") is not None:
+            assert rs.sample[k] == rec["sample"]
+        assert rs.status[k] == sol["status"] and rs.method[k] == sol.get("method")
+        pose = sol.get("pose")
+        assert bool(rs.has_pose[k]) == (pose is not None)
+        if pose is not None:
+            want = [math.nan if v is None else v for v in [*pose["position"], *pose["quaternion"]]]
+            got = [*rs.position[k], *rs.quaternion[k]]
+            assert np.array_equal(np.array(got), np.array(want, float), equal_nan=True)  # bit-identical to json's floats
+
+
+def test_pattern_path_equals_json(synthetic) -> None:
+    path, stand, _ = synthetic
+    with Log(path) as log:
+        rs = R.recorded_solves(log)
+        ref = _reference(log)
+    assert len(rs) == stand.solved
+    _check(rs, ref)
+
+
+def test_json_path_gives_the_same(synthetic, monkeypatch: pytest.MonkeyPatch) -> None:
+    path, _, _ = synthetic
+    with Log(path) as log:
+        fast = R.recorded_solves(log)
+        monkeypatch.setattr(R, "_RECORD_RE", re.compile(rb"(?!)"))  # no record has the daemon's shape
+        slow = R.recorded_solves(log)
+    for k in ("t_ns", "sample", "has_sample", "has_pose"):
+        assert np.array_equal(getattr(fast, k), getattr(slow, k)), k
+    assert np.array_equal(fast.position, slow.position) and np.array_equal(fast.quaternion, slow.quaternion)
+    assert fast.status == slow.status and fast.method == slow.method
+
+
+def test_records_of_other_shapes(tmp_path: Path) -> None:
+    """Daemon-shaped records mixed with reordered keys, a null pose, NaN in a pose, a cached re-publish and no data."""
+    rec = Recorder(tmp_path, fsync=False).start()
+    pose = {"position": [0.1, -0.2, 0.7000000000000001], "quaternion": [1.0, 0.0, 1e-17, -0.0]}
+
+    def daemon(tick: int, sample: int | None, fresh: bool, solution: dict | None) -> dict:
+        r = {"tick": tick, "sample": sample, "status": "unique", "status_code": 0, "valid": True, "continuity": False, "fresh": fresh,
+             "pose": pose, "solve_time_s": 1e-5, "latency_s": None, "age_s": 0.0}
+        if solution is not None:
+            r["solution"] = solution
+        return r
+
+    t0 = 1_700_000_000_000_000_000
+    records = [
+        daemon(1, 0, True, {"status": "unique", "method": "four_angles", "pose": pose, "candidates": [pose], "residuals": {"L1": 1e-7}}),
+        daemon(2, 1, True, {"status": "no_solution", "method": None, "pose": None, "candidates": []}),
+        daemon(3, 1, False, {"status": "unique", "method": "four_angles", "pose": pose}),  # not fresh: left out
+        daemon(4, None, False, None),  # no data
+        {"solution": {"pose": {"quaternion": [1.0, 0.0, 0.0, 0.0], "position": [0.0, 0.0, 0.5]}, "method": "auto", "status": "ambiguous"}, "sample": 7, "tick": 5},
+        daemon(6, 8, True, {"status": "unique", "method": "six_angles", "pose": {"position": [float("nan"), 0.0, 0.5], "quaternion": [1.0, 0.0, 0.0, 0.0]}}),
+        daemon(7, 9, True, {"status": "degenerate", "method": "six_angles", "pose": pose}),
+    ]
+    for k, r in enumerate(records):
+        rec.solution(t0 + k * 2_000_000, r)
+    rec.close()
+    with Log(rec.files[0]) as log:
+        rs = R.recorded_solves(log)
+        ref = _reference(log)
+    assert [r["tick"] for _, r in ref] == [1, 2, 5, 6, 7]
+    _check(rs, ref)
+    assert np.isnan(rs.position[3, 0]) and rs.has_pose[3]
+
+
+def test_find_sets_equals_the_dict_lookup() -> None:
+    rng = np.random.default_rng(1)
+    n = 500
+    ns = np.sort(rng.choice(10**6, n, replace=False)).astype(np.int64) * 10 + 1_700_000_000_000_000_000
+    sets = SetTable(np.arange(n) % 256, ns, {})
+    k = rng.integers(0, n, 300)
+    t = ns[k] + rng.integers(-4, 5, 300)  # within +-3 ns: found; 4: not
+    sample = (k % 256).astype(np.int64)
+    sample[::17] += 1  # wrong counter: not found
+    has = np.ones(300, bool)
+    has[::23] = False
+    got = _find_sets(sets, sample, has, t)
+    by_key = {key: i for i, key in enumerate(zip(sets.sample.tolist(), sets.newest_ns.tolist()))}
+    want = []
+    for s, h, tt in zip(sample.tolist(), has.tolist(), t.tolist()):
+        i = -1
+        if h:
+            for dt in (0, -1, 1, -2, 2, -3, 3):
+                if (s, tt + dt) in by_key:
+                    i = by_key[(s, tt + dt)]
+                    break
+        want.append(i)
+    assert got.tolist() == want and 0 < sum(i >= 0 for i in want) < 300
+
+
+def test_the_daemons_record_takes_the_pattern_path(tmp_path: Path) -> None:
+    """A record built by the daemon's own Daemon.solution_record, written by the Recorder, is cut out by the pattern."""
+    from types import SimpleNamespace
+
+    from hexapose.daemon.loop import TickOutput
+    from hexapose.daemon.run import Daemon
+    from hexapose.solvers import Geometry, solve
+    from hexapose.solvers.ik import inverse_kinematics_batch
+
+    from hexapose.replay.resolve import measurement_of, required_names
+
+    g = Geometry.example("general-6-6")
+    r = inverse_kinematics_batch(g, g.home_position[None, :], np.array([[1.0, 0.0, 0.0, 0.0]]))
+    values = {f"L{i + 1}": float(r["lengths"][0, i]) for i in range(6)}
+    for leg in sorted(g.encoders):
+        for e in g.encoders[leg]:
+            values[f"{e}_{leg}"] = float(r[e][0, leg - 1])
+    assert set(required_names(g, ())) <= set(values)
+    sol = solve(g, measurement_of(g, (), values), "auto")
+    out = TickOutput(now=1.0, status=sol.status.value, valid=sol.valid, continuity=False, pose=sol.pose, solution=sol, sample=3,
+                     fresh=True, newest_rx=0.9999, age=1e-4, solve_time=2e-5)
+    fake = SimpleNamespace(state=SimpleNamespace(diag=SimpleNamespace(ticks=42)))
+    record = Daemon.solution_record(fake, out, 1.0001)  # type: ignore[arg-type]
+    rec = Recorder(tmp_path, fsync=False).start()
+    rec.solution(1_700_000_000_000_000_000, record)
+    rec.close()
+    with Log(rec.files[0]) as log:
+        c = log.scan.chunks[-1]
+        idx = c.index[log.channel_id(fmt.TOPIC_SOLUTION)]
+        data = log.scan.chunk_data(c)
+        off = int(idx[0, 1])
+        length = int.from_bytes(data[off + 1 : off + 9], "little")
+        assert R._RECORD_RE.match(data, off + 31, off + 9 + length) is not None
+        rs = R.recorded_solves(log)
+        _check(rs, _reference(log))
+    assert rs.sample.tolist() == [3] and rs.status == [sol.status.value]
