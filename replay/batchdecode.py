@@ -73,8 +73,7 @@ def decode_frames(codec: Any, frames: Frames) -> Decoded:
     reject(~known | frames.extended, "unknown_id")
     table = _crc_table()
     names: list[str] = sorted({f.name for lay in inputs.values() for f in lay.measurements})
-    values = {k: np.full(n, np.nan) for k in names}
-    sample = np.zeros(n, np.int64)
+    accepted: list[tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]] = []  # per identifier: frames, counters, values
     for fid, lay in inputs.items():
         sel = np.flatnonzero(alive & (frames.id == fid))
         if not len(sel):
@@ -117,12 +116,25 @@ def decode_frames(codec: Any, frames: Frames) -> Decoded:
             v[sna] = np.nan
             vals[f.name] = v
         reject(_mask(n, sel[range_bad]), "range")
-        ok = ~range_bad
-        for name, v in vals.items():
-            values[name][sel[ok]] = v[ok]
-        sample[sel[ok]] = counter[ok]
+        if range_bad.any():
+            ok = ~range_bad
+            sel, counter, vals = sel[ok], counter[ok], {k: v[ok] for k, v in vals.items()}
+        accepted.append((sel, counter, vals))
+    # the accepted frames are final only now: place each identifier's values at its frames' rank among them
     idx = np.flatnonzero(alive)
-    return Decoded(idx, sample[idx], frames.t_ns[idx], frames.id[idx], {k: v[idx] for k, v in values.items()}, rejects)
+    m = len(idx)
+    everything = m == n
+    rank = None if everything else np.cumsum(alive) - 1
+    values = {k: np.full(m, np.nan) for k in names}
+    sample = np.zeros(m, np.int64)
+    for sel, counter, vals in accepted:
+        at = sel if everything else rank[sel]  # type: ignore[index]
+        for name, v in vals.items():
+            values[name][at] = v
+        sample[at] = counter
+    if everything:
+        return Decoded(idx, sample, frames.t_ns, frames.id, values, rejects)
+    return Decoded(idx, sample, frames.t_ns[idx], frames.id[idx], values, rejects)
 
 
 def _mask(n: int, idx: np.ndarray) -> np.ndarray:

@@ -20,7 +20,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from . import format as fmt
-from .scan import LogError, Scan, scan
+from .scan import ChunkInfo, LogError, Scan, scan
 
 #: Hex digit value of each ASCII code (0 for anything else).
 _HEX = np.zeros(256, np.uint8)
@@ -28,6 +28,10 @@ for _i, _c in enumerate(b"0123456789ABCDEF"):
     _HEX[_c] = _i
 for _i, _c in enumerate(b"abcdef"):
     _HEX[_c] = 10 + _i
+
+
+_MSG_BODY = 31
+"""Bytes from the start of an MCAP Message record to its data: opcode, length, channel id, sequence, log and publish time."""
 
 
 @dataclass
@@ -58,17 +62,23 @@ class Frames:
         return cls(z, z.copy(), b, b.copy(), b.copy(), b.copy(), b.copy(), z.copy(), np.zeros((0, width), np.uint8))
 
     @classmethod
-    def concat(cls, parts: list["Frames"]) -> "Frames":
+    def concat(cls, parts: list["Frames"], sort: bool = True) -> "Frames":
+        """The frames of all parts, in time order (stable: equal times keep the parts' order; sort=False: as given)."""
         if not parts:
             return cls.empty()
+        if len(parts) == 1:
+            f = parts[0]
+            t = f.t_ns
+            if not sort or len(t) < 2 or bool(np.all(t[1:] >= t[:-1])):
+                return f
+            return f.take(np.argsort(t, kind="stable"))
         width = max(p.data.shape[1] for p in parts)
         data = np.concatenate([np.pad(p.data, ((0, 0), (0, width - p.data.shape[1]))) for p in parts])
         f = cls(
             *(np.concatenate([getattr(p, k) for p in parts]) for k in ("t_ns", "id", "extended", "fd", "brs", "error", "remote", "dlc")),
             data=data,
         )
-        order = np.argsort(f.t_ns, kind="stable")
-        return f.take(order)
+        return f.take(np.argsort(f.t_ns, kind="stable")) if sort else f
 
     def take(self, idx: np.ndarray) -> "Frames":
         return Frames(*(getattr(self, k)[idx] for k in ("t_ns", "id", "extended", "fd", "brs", "error", "remote", "dlc", "data")))
@@ -93,26 +103,100 @@ class Frames:
             )
 
 
+#: Byte value of every two-character hex pair read as a little-endian uint16 (first char in the low byte).
+_HEX2 = (_HEX[np.arange(65536) & 0xFF].astype(np.uint16) << 4 | _HEX[np.arange(65536) >> 8]).astype(np.uint8)
+
+
 def _digits(rows: np.ndarray, col: int, width: int) -> np.ndarray:
     """Right-aligned decimal field -> int64 (spaces count as leading zeros)."""
+    if width < 8:
+        return _digits_small(rows, col, width)
+    low = _swar8(np.ascontiguousarray(rows[:, col + width - 8 : col + width]).view("<u8").ravel())
+    return low if width == 8 else _digits_small(rows, col, width - 8) * 100_000_000 + low
+
+
+def _digits_small(rows: np.ndarray, col: int, width: int) -> np.ndarray:
+    if width <= 2:
+        out = _DEC[rows[:, col]]
+        return out * 10 + _DEC[rows[:, col + 1]] if width == 2 else out
     block = rows[:, col : col + width].astype(np.int64) - 48
     block[block < 0] = 0
     weights = 10 ** np.arange(width - 1, -1, -1, dtype=np.int64)
     return block @ weights
 
 
-def parse_frames_fixed(rows: np.ndarray, max_data: int) -> Frames:
-    """Parse (N, record_size) uint8 rows of fixed-layout CanFrame records."""
-    c = fmt.FRAME_COLS
-    sec = _digits(rows, *c["sec"])
-    nsec = _digits(rows, *c["nsec"])
-    dlc = _digits(rows, *c["dlc"])
-    flags = {k: rows[:, c[k][0]] == ord("t") for k in ("extended", "fd", "brs", "error", "remote")}
-    hexcols = rows[:, fmt.FRAME_DATA_COL : fmt.FRAME_DATA_COL + 2 * max_data]
-    nib = _HEX[hexcols]
-    data = (nib[:, 0::2] << 4) | nib[:, 1::2]
-    data[np.arange(max_data)[None, :] >= np.minimum(dlc, max_data)[:, None]] = 0
-    return Frames(sec * 1_000_000_000 + nsec, _digits(rows, *c["id"]), flags["extended"], flags["fd"], flags["brs"], flags["error"], flags["remote"], dlc, data)
+#: Decimal digit value of each ASCII code (0 for anything else, the space padding included).
+_DEC = np.zeros(256, np.int64)
+_DEC[48:58] = np.arange(10)
+_SPACE_TO_ZERO, _ZEROS = np.uint64(0x1010101010101010), np.uint64(0x3030303030303030)
+_PAIRS, _QUADS, _LOW32 = np.uint64(0x00FF00FF00FF00FF), np.uint64(0x0000FFFF0000FFFF), np.uint64(0xFFFFFFFF)
+_U8, _U16, _U32 = np.uint64(8), np.uint64(16), np.uint64(32)
+_U10, _U100, _U10000 = np.uint64(10), np.uint64(100), np.uint64(10000)
+
+
+_FLAGS = ("extended", "fd", "brs", "error", "remote")
+
+
+class _Compact:
+    """Where the fields of a fixed-layout frame record are copied to, per record.
+
+    Only the ~50 bytes replay reads of each ~200-byte message are gathered,
+    into rows whose 8-byte groups are aligned: the last 8 digits of sec, nsec
+    and id and the message's record-length field are read as uint64 words,
+    the hex payload as uint16 pairs.  cols: byte offsets from the start of the
+    MCAP Message record; the other attributes: column of each field in a row.
+    """
+
+    def __init__(self, max_data: int):
+        c = fmt.FRAME_COLS
+        b = _MSG_BODY
+        cols: list[int] = []
+        for k in ("sec", "nsec", "id"):
+            col, w = c[k]
+            assert 8 <= w <= 18, (k, w)
+            cols += range(b + col + w - 8, b + col + w)
+        cols += range(1, 9)  # the record length (little-endian u64 after the opcode)
+        self.hi: dict[str, tuple[int, int]] = {}
+        for k in ("sec", "nsec", "id"):
+            col, w = c[k]
+            self.hi[k] = (len(cols), w - 8)
+            cols += range(b + col, b + col + w - 8)
+        self.dlc = (len(cols), c["dlc"][1])
+        cols += range(b + c["dlc"][0], b + c["dlc"][0] + c["dlc"][1])
+        self.flags = len(cols)
+        cols += [b + c[k][0] for k in _FLAGS]
+        cols += [0] * (-len(cols) % 8)  # padding (the opcode byte) up to the 8-aligned payload
+        self.data = len(cols)
+        cols += range(b + fmt.FRAME_DATA_COL, b + fmt.FRAME_DATA_COL + 2 * max_data)
+        cols += [0] * (-len(cols) % 8)
+        self.cols = np.asarray(cols, np.int64)
+        self.span = int(self.cols.max()) + 1
+        self.max_data = max_data
+
+    def parse(self, a: np.ndarray) -> tuple[np.ndarray, Frames]:
+        """(record length of each row, the frames) of (N, len(cols)) gathered rows."""
+        a = np.ascontiguousarray(a)
+        words = a[:, :32].view("<u8")  # (N, 4): sec, nsec, id low digits; record length
+        lo = _swar8(words[:, :3])
+        sec, nsec, fid = (_digits_small(a, *self.hi[k]) * 100_000_000 + lo[:, j] for j, k in enumerate(("sec", "nsec", "id")))
+        dlc = _digits_small(a, *self.dlc)
+        flags = [a[:, self.flags + j] == ord("t") for j in range(len(_FLAGS))]
+        md = self.max_data
+        data = _HEX2[a[:, self.data : self.data + 2 * md].view("<u2")]
+        if (dlc < md).any():  # past the DLC the record holds padding, not hex: zero
+            data[np.arange(md)[None, :] >= np.minimum(dlc, md)[:, None]] = 0
+        return words[:, 3].astype(np.int64), Frames(sec * 1_000_000_000 + nsec, fid, *flags, dlc, data)
+
+
+def _swar8(x: np.ndarray) -> np.ndarray:
+    """Eight right-aligned decimal characters (space = leading zero) held in little-endian uint64 words -> int64.
+
+    Three multiply-shift-mask steps combine digit pairs, then quads, then all eight ("SWAR")."""
+    x = (x | _SPACE_TO_ZERO) - _ZEROS  # space (0x20) | 0x10 = "0"; digits keep their code
+    x = (x * _U10 + (x >> _U8)) & _PAIRS
+    x = (x * _U100 + (x >> _U16)) & _QUADS
+    x = (x * _U10000 + (x >> _U32)) & _LOW32
+    return x.astype(np.int64)
 
 
 def parse_frames_json(records: list[tuple[int, bytes]], width: int = 64) -> Frames:
@@ -211,7 +295,13 @@ class Log:
         return self.scan.topic_channel(topic)
 
     def frames(self, topic: str = fmt.TOPIC_RX, progress: Callable[[int, int], None] | None = None) -> Frames:
-        """Every frame of a CanFrame topic, sorted by time."""
+        """Every frame of a CanFrame topic, sorted by time.
+
+        Fixed-layout records: the bytes of the fields (and the message's
+        record length) are gathered out of each chunk at the offsets the
+        message index gives (:class:`_Compact`), and all are parsed together
+        at the end.  A record of another length (an oversized payload, another
+        writer) or one cut by the end of its chunk goes through ``json.loads``."""
         cid = self.channel_id(topic)
         if cid is None:
             return Frames.empty()
@@ -219,28 +309,63 @@ class Log:
         fixed = ch.metadata.get(fmt.LAYOUT_KEY) == fmt.LAYOUT
         rsize = int(ch.metadata.get("record_size", "0") or 0)
         max_data = (rsize - fmt.FRAME_DATA_COL - 2) // 2 if fixed else 64
-        parts: list[Frames] = []
+        lay = _Compact(max_data) if fixed and max_data >= 0 else None
+        gathered: list[np.ndarray] = []
+        where: list[tuple[ChunkInfo, np.ndarray]] = []  # chunk and message numbers of each gathered block
+        slow: list[tuple[ChunkInfo, np.ndarray]] = []  # messages for json.loads
         chunks = [c for c in self.scan.chunks if cid in c.index]
         for k, c in enumerate(chunks):
-            data = np.frombuffer(self.scan.chunk_data(c), np.uint8)
-            offs = c.index[cid][:, 1].astype(np.int64)
-            # record length field of each message (bytes 1..8 after the offset)
-            lens = data[(offs[:, None] + 1 + np.arange(8)[None, :])].copy().view("<u8").ravel().astype(np.int64) - 22
-            body = offs + 31
-            if fixed:
-                good = lens == rsize
-                if good.any():
-                    rows = np.lib.stride_tricks.sliding_window_view(data, rsize)[body[good]]
-                    parts.append(parse_frames_fixed(rows, max_data))
-                bad = np.flatnonzero(~good)
+            n = len(c.index[cid])
+            if lay is None:
+                slow.append((c, np.arange(n)))
             else:
-                bad = np.arange(len(offs))
-            if len(bad):
-                recs = [(int(c.index[cid][i, 0]), data[body[i] : body[i] + lens[i]].tobytes()) for i in bad]
-                parts.append(parse_frames_json(recs, max(8, max_data)))
+                data = np.frombuffer(self.scan.chunk_data(c), np.uint8)
+                offs = c.index[cid][:, 1].astype(np.int64)
+                fits = offs + lay.span <= len(data)
+                pick = np.arange(n) if fits.all() else np.flatnonzero(fits)
+                gathered.append(np.lib.stride_tricks.sliding_window_view(data, lay.span)[offs[pick]][:, lay.cols])
+                where.append((c, pick))
+                if len(pick) < n:
+                    slow.append((c, np.flatnonzero(~fits)))
             if progress is not None:
                 progress(k + 1, len(chunks))
-        return Frames.concat(parts)
+        parts: list[Frames] = []
+        seqs: list[np.ndarray] = []  # place of each part's frames in the file (message order), for ties in time
+        base = {id(c): b for c, b in zip(chunks, np.cumsum([0] + [len(c.index[cid]) for c in chunks]).tolist())}
+        if gathered:
+            assert lay is not None
+            lens, f = lay.parse(np.concatenate(gathered) if len(gathered) > 1 else gathered[0])
+            seq = np.concatenate([pick + base[id(c)] for c, pick in where])
+            good = lens == rsize + _MSG_BODY - 9
+            if not good.all():  # records of another length: json.loads below
+                start = 0
+                for c, pick in where:
+                    bad = ~good[start : start + len(pick)]
+                    if bad.any():
+                        slow.append((c, pick[bad]))
+                    start += len(pick)
+                keep = np.flatnonzero(good)
+                f, seq = f.take(keep), seq[keep]
+            parts.append(f)
+            seqs.append(seq)
+        for c, msgs in slow:
+            parts.append(self._json_frames(c, cid, msgs, max(8, max_data)))
+            seqs.append(msgs + base[id(c)])
+        if len(parts) == 1:
+            return Frames.concat(parts)  # sorted already unless the file is not in time order
+        f = Frames.concat(parts, sort=False)
+        return f.take(np.lexsort((np.concatenate(seqs), f.t_ns)))
+
+    def _json_frames(self, c: ChunkInfo, cid: int, msgs: np.ndarray, width: int) -> Frames:
+        """Messages `msgs` (numbers in the chunk's index) of channel `cid`, parsed with json.loads."""
+        data = self.scan.chunk_data(c)
+        idx = c.index[cid]
+        recs = []
+        for i in msgs.tolist():
+            t, off = int(idx[i, 0]), int(idx[i, 1])
+            length = int.from_bytes(data[off + 1 : off + 9], "little")
+            recs.append((t, data[off + _MSG_BODY : off + 9 + length]))
+        return parse_frames_json(recs, width)
 
     def json_messages(self, topic: str) -> list[tuple[int, dict[str, Any]]]:
         """(log_time ns, record) of a JSON topic, sorted by time."""

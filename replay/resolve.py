@@ -308,6 +308,13 @@ _STATUS_NAMES = {0: "unique", 1: "ambiguous", 2: "degenerate", 3: "inconsistent"
 _METHOD_NAMES = {v: k for k, v in fmt.METHOD_CODES.items()}
 
 
+def _names_of(codes: Any, table: dict[int, str], default: str | None) -> list[str]:
+    """Names of integer codes (default, or the code as text when None, for codes not in `table`), one lookup per distinct code."""
+    u, inv = np.unique(np.asarray(codes).astype(np.int64), return_inverse=True)
+    names = np.array([table.get(c, str(c) if default is None else default) for c in u.tolist()], dtype=object)
+    return names[inv.ravel()].tolist()  # type: ignore[no-any-return]
+
+
 def solve_sets(geometry: Any, sets: SetTable, method: str, legs: Sequence[int], refine: bool, *, batch: bool = True) -> tuple[np.ndarray, np.ndarray, list[str], list[str], bool]:
     """(positions (N, 3), quaternions (N, 4), statuses, methods, batch used) for the sets.
 
@@ -326,8 +333,8 @@ def solve_sets(geometry: Any, sets: SetTable, method: str, legs: Sequence[int], 
     if batch and fn is not None and method != "lengths_only":
         L, T1, T2, PS = _arrays(geometry, sets, legs)
         res = fn(geometry, L, T1, T2, PS, method=method, refine=refine, legs=list(legs) or None)
-        statuses = [_STATUS_NAMES.get(int(c), str(int(c))) for c in res.status.tolist()]
-        methods = [_METHOD_NAMES.get(int(c), method) for c in res.method.tolist()]
+        statuses = _names_of(res.status, _STATUS_NAMES, None)
+        methods = _names_of(res.method, _METHOD_NAMES, method)
         return np.asarray(res.position, float), np.asarray(res.quaternion, float), statuses, methods, True
     statuses, methods = [], []
     prior = None

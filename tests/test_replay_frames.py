@@ -1,0 +1,83 @@
+"""Reading raw frames back: the whole-array fixed-layout parser equals json.loads on every record, odd frames included."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from hexapose.replay import format as fmt
+from hexapose.replay.logread import Log, parse_frames_json
+from hexapose.replay.recorder import Recorder
+from hexapose.replay.scan import iter_chunk_messages
+
+FIELDS = ("t_ns", "id", "extended", "fd", "brs", "error", "remote", "dlc", "data")
+
+
+def _odd_frames(n: int, seed: int) -> list[tuple[can.Message, int]]:
+    rng = np.random.default_rng(seed)
+    out = []
+    t = 1_700_000_000_000_000_000
+    for k in range(n):
+        t += int(rng.integers(1, 3_000_000_000))  # up to 3 s apart: every digit of sec and nsec moves
+        kind = k % 9
+        if kind == 0:
+            m = can.Message(arbitration_id=int(rng.integers(0, 0x1FFFFFFF)), is_extended_id=True, data=os.urandom(8))
+        elif kind == 1:
+            m = can.Message(arbitration_id=0x123, is_remote_frame=True, dlc=int(rng.integers(0, 9)))
+        elif kind == 2:
+            m = can.Message(arbitration_id=0, is_error_frame=True, data=b"\x04\x00", check=False)
+        elif kind == 3:
+            m = can.Message(arbitration_id=0x7FF, data=os.urandom(int(rng.integers(0, 8))))  # short payload
+        elif kind == 4:
+            m = can.Message(arbitration_id=0x100, is_fd=True, bitrate_switch=True, data=os.urandom(64))  # too long for the classic layout
+        else:
+            m = can.Message(arbitration_id=0x100 + kind, data=os.urandom(8))
+        out.append((m, t))
+    return out
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_fixed_parser_equals_json_on_odd_frames(tmp_path: Path, fd: bool) -> None:
+    rec = Recorder(tmp_path, fsync=False, fd=fd, chunk_seconds=0.01).start()
+    for m, t in _odd_frames(3000, seed=int(fd)):
+        rec.frame_in(m, t)
+    rec.close()
+    with Log(rec.files[0]) as log:
+        fast = log.frames()
+        cid = log.channel_id(fmt.TOPIC_RX)
+        assert len(log.scan.chunks) > 1
+        recs = sorted(((t, d) for _, t, d in iter_chunk_messages(log.scan, {cid})), key=lambda x: x[0])
+    slow = parse_frames_json(recs, fast.data.shape[1])
+    assert len(fast) == 3000
+    for k in FIELDS:
+        assert np.array_equal(getattr(fast, k), getattr(slow, k)), k
+    assert fast.fd.any() and fast.remote.any() and fast.error.any() and fast.extended.any() and (fast.dlc < 8).any()
+
+
+def test_a_channel_without_the_fixed_layout_is_read_with_json(tmp_path: Path) -> None:
+    """Another writer's CanFrame records (no layout metadata, keys in another order) read the same."""
+    import json
+
+    from mcap.writer import Writer
+
+    frames = _odd_frames(200, seed=7)
+    path = tmp_path / "other.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("hexapose.CanFrame", "jsonschema", fmt.schema_bytes(fmt.CAN_FRAME_SCHEMA))
+        cid = w.register_channel(fmt.TOPIC_RX, "json", sid)
+        for m, t in frames:
+            r = {"data": bytes(m.data).hex(), "dlc": m.dlc, "id": m.arbitration_id, "timestamp": {"nsec": t % 10**9, "sec": t // 10**9},
+                 "extended": m.is_extended_id, "fd": m.is_fd, "brs": m.bitrate_switch, "error": m.is_error_frame, "remote": m.is_remote_frame}
+            w.add_message(cid, t, json.dumps(r).encode(), t)
+        w.finish()
+    with Log(path) as log:
+        got = log.frames()
+    assert got.t_ns.tolist() == [t for _, t in frames]
+    assert got.id.tolist() == [m.arbitration_id for m, _ in frames]
+    assert [bytes(got.data[i, : got.dlc[i]]) for i in range(len(got)) if not got.remote[i]] == [bytes(m.data) for m, _ in frames if not m.is_remote_frame]
