@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
 import weakref
 from typing import Any, Sequence
 
@@ -510,47 +511,6 @@ def solve_normal(N: list[list[float]], g: Sequence[float]) -> tuple[list[float] 
     return _chol_solve6(N, g, tol)  # type: ignore[no-any-return]
 
 
-def residuals_of(C: Consts, o: Obs, p: Vec, R: Mat, items: Sequence[tuple[int, int, int]]) -> list[tuple[int, float, float, float]]:
-    """Residuals of selected measurements only.
-
-    items: (column, kind, index) with kind 0 = actuated length of leg index,
-    1 = passive length, 2 = t1 of leg index, 3 = t2 of leg index.  Returns
-    (column, residual in SI units, weighted residual, weight) per item.
-    """
-    px, py, pz = p
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
-    out = []
-    for col, kind, i in items:
-        if kind == 1:
-            bx, by, bz = C.bp[i]
-            ax, ay, az = C.ap[i]
-        else:
-            bx, by, bz = C.b[i]
-            ax, ay, az = C.a[i]
-        dx = px + r00 * bx + r01 * by + r02 * bz - ax
-        dy = py + r10 * bx + r11 * by + r12 * bz - ay
-        dz = pz + r20 * bx + r21 * by + r22 * bz - az
-        if kind == 0:
-            r = o.L[i] - math.sqrt(dx * dx + dy * dy + dz * dz)
-            w = C.wL
-        elif kind == 1:
-            r = o.P[i] - math.sqrt(dx * dx + dy * dy + dz * dz)
-            w = C.wP
-        else:
-            u, v, ww = C.u[i], C.v[i], C.w[i]
-            X = dx * ww[0] + dy * ww[1] + dz * ww[2]
-            Y = -(dx * v[0] + dy * v[1] + dz * v[2])
-            e = o.enc[i]
-            if kind == 2:
-                r = wrap(e[0] - math.atan2(Y, X))  # type: ignore[index]
-            else:
-                s = dx * u[0] + dy * u[1] + dz * u[2]
-                r = e[1] - math.atan2(s, math.sqrt(X * X + Y * Y))  # type: ignore[index,operator]
-            w = C.wE
-        out.append((col, r, r * w, w))
-    return out
-
-
 # --------------------------------------------------------------------------- fused Gauss-Newton step
 
 
@@ -575,7 +535,6 @@ def gauss_newton_step(C: Consts, o: Obs, p: Vec, R: Mat) -> tuple[list[float], f
     n44 = n45 = 0.0
     n55 = 0.0
     g0 = g1 = g2 = g3 = g4 = g5 = 0.0
-    rr = 0.0
     res: list[float] = []
     legs: list[tuple[float, ...]] = []
     # actuated lengths, then passive lengths: row = w (n, q x n), n the unit leg direction
@@ -600,7 +559,6 @@ def gauss_newton_step(C: Consts, o: Obs, p: Vec, R: Mat) -> tuple[list[float], f
         n44 += j4 * j4; n45 += j4 * j5
         n55 += j5 * j5
         g0 += j0 * r; g1 += j1 * r; g2 += j2 * r; g3 += j3 * r; g4 += j4 * r; g5 += j5 * r  # fmt: skip
-        rr += r * r
     # encoders: rows of t1 (and t2) of each instrumented leg, as in linearise
     wE = C.wE
     atan2 = math.atan2
@@ -618,13 +576,30 @@ def gauss_newton_step(C: Consts, o: Obs, p: Vec, R: Mat) -> tuple[list[float], f
         if not -math.pi < a <= math.pi:
             a = wrap(a)
         r = a * wE
+        res.append(r)
         k = -wE / hh
         j0 = k * (X * v0 + Y * w0)
         j1 = k * (X * v1 + Y * w1)
         j2 = k * (X * v2 + Y * w2)
-        nrow = 2 if has2 else 1
-        while True:
+        j3, j4, j5 = qy * j2 - qz * j1, qz * j0 - qx * j2, qx * j1 - qy * j0
+        n00 += j0 * j0; n01 += j0 * j1; n02 += j0 * j2; n03 += j0 * j3; n04 += j0 * j4; n05 += j0 * j5
+        n11 += j1 * j1; n12 += j1 * j2; n13 += j1 * j3; n14 += j1 * j4; n15 += j1 * j5
+        n22 += j2 * j2; n23 += j2 * j3; n24 += j2 * j4; n25 += j2 * j5
+        n33 += j3 * j3; n34 += j3 * j4; n35 += j3 * j5
+        n44 += j4 * j4; n45 += j4 * j5
+        n55 += j5 * j5
+        g0 += j0 * r; g1 += j1 * r; g2 += j2 * r; g3 += j3 * r; g4 += j4 * r; g5 += j5 * r  # fmt: skip
+        if has2:
+            # the t2 row of the same leg: dt2/dd = (h u - (s/h) d_perp) / rho^2, d_perp = d - s u
+            s = dx * u0 + dy * u1 + dz * u2
+            h = sqrt(hh)
+            r = (e[1] - atan2(s, h)) * wE  # type: ignore[index,operator]
             res.append(r)
+            k1 = wE * h / (rho * rho)
+            k2 = wE * s / (h * rho * rho)
+            j0 = k1 * u0 - k2 * (dx - s * u0)
+            j1 = k1 * u1 - k2 * (dy - s * u1)
+            j2 = k1 * u2 - k2 * (dz - s * u2)
             j3, j4, j5 = qy * j2 - qz * j1, qz * j0 - qx * j2, qx * j1 - qy * j0
             n00 += j0 * j0; n01 += j0 * j1; n02 += j0 * j2; n03 += j0 * j3; n04 += j0 * j4; n05 += j0 * j5
             n11 += j1 * j1; n12 += j1 * j2; n13 += j1 * j3; n14 += j1 * j4; n15 += j1 * j5
@@ -633,19 +608,8 @@ def gauss_newton_step(C: Consts, o: Obs, p: Vec, R: Mat) -> tuple[list[float], f
             n44 += j4 * j4; n45 += j4 * j5
             n55 += j5 * j5
             g0 += j0 * r; g1 += j1 * r; g2 += j2 * r; g3 += j3 * r; g4 += j4 * r; g5 += j5 * r  # fmt: skip
-            rr += r * r
-            nrow -= 1
-            if not nrow:
-                break
-            # the t2 row of the same leg: dt2/dd = (h u - (s/h) d_perp) / rho^2, d_perp = d - s u
-            s = dx * u0 + dy * u1 + dz * u2
-            h = sqrt(hh)
-            r = (e[1] - atan2(s, h)) * wE  # type: ignore[index,operator]
-            k1 = wE * h / (rho * rho)
-            k2 = wE * s / (h * rho * rho)
-            j0 = k1 * u0 - k2 * (dx - s * u0)
-            j1 = k1 * u1 - k2 * (dy - s * u1)
-            j2 = k1 * u2 - k2 * (dz - s * u2)
+    # |res|^2 in row order (a C loop; the same sequential sum as rr += r * r)
+    rr = sum(map(operator.mul, res, res))
     # solve_normal, unrolled (the same operations as _chol_solve6)
     tol = 1e-14 * max(n00, n11, n22, n33, n44, n55)
     if n00 <= tol:
@@ -707,7 +671,12 @@ def gauss_newton_step(C: Consts, o: Obs, p: Vec, R: Mat) -> tuple[list[float], f
 
 
 def gate_plan(C: Consts, items: Sequence[tuple[int, int, int]]) -> list[tuple[Any, ...]]:
-    """items of :func:`residuals_of` with the joint centres appended, the form :func:`gate_residuals` reads."""
+    """Measurements to gate, as :func:`gate_residuals` reads them.
+
+    items: (column in Obs order, kind, index) with kind 0 = actuated length
+    of leg index, 1 = passive length, 2 = t1 of leg index, 3 = t2 of leg
+    index; the joint centres (a, b) of the leg are appended to each.
+    """
     return [(col, kind, i) + (C.pasc[i] if kind == 1 else C.legc[i]) for col, kind, i in items]
 
 
@@ -717,8 +686,8 @@ def gate_residuals(C: Consts, o: Obs, p: Vec, R: Mat, plan: Sequence[tuple[Any, 
     plan: from :func:`gate_plan`.  lim_l (m) applies to lengths (kinds 0
     and 1), lim_e (rad) to encoders.  Returns None when every residual is
     within its limit, else (the weighted residuals of the items in a vector
-    of all o.n measurements, zeros elsewhere; the sum of their squares).  The
-    same numbers as residuals_of.
+    of all o.n measurements, zeros elsewhere; the sum of their squares).
+    Residuals are measured minus predicted, as in :func:`residuals`.
     """
     px, py, pz = p
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = R

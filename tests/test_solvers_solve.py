@@ -100,6 +100,30 @@ def test_fig3_twin_is_ambiguous(fig3: Geometry, angle: float) -> None:
         assert np.allclose(m2.angles[leg], m.angles[leg], atol=1e-12)
 
 
+def test_runner_up_candidates_are_full_poses(fig3: Geometry) -> None:
+    """Runner-up candidates build their arrays on first use; they must behave as any Pose does."""
+    import copy
+    import pickle
+
+    true = fig3_twin_pose(fig3, 0.12)
+    m = inverse_kinematics(fig3, true).with_angles(fig3.encoders)
+    s = solve(fig3, m, "four_angles")
+    assert s.status is Status.AMBIGUOUS and len(s.candidates) == 2
+    other = s.candidates[1]
+    assert isinstance(other, Pose)
+    # untouched copies (pickle, deepcopy) and the original give the same pose
+    for c in (pickle.loads(pickle.dumps(other)), copy.deepcopy(other), other):
+        assert np.allclose(c.rotation, Pose(c.position, c.quaternion).rotation, atol=1e-12)
+        assert c.to_dict() == other.to_dict()
+        dp, da = c.distance(true)
+        assert dp > 0.1 or da > 0.1  # the mirror twin, not the true pose
+    with pytest.raises(AttributeError):
+        other.no_such_attribute  # noqa: B018
+    # the same numbers as a solve that reads the candidate at once
+    again = solve(fig3, m, "four_angles").candidates[1]
+    assert np.array_equal(again.position, other.position) and np.array_equal(again.quaternion, other.quaternion)
+
+
 def test_fig3_away_from_family_is_unique(fig3: Geometry) -> None:
     home = Pose(fig3.home_position, fig3.home_quaternion)
     s = solve(fig3, inverse_kinematics(fig3, home).with_angles(fig3.encoders))
