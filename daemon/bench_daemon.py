@@ -52,7 +52,11 @@ def run(quick: bool) -> list[dict[str, Any]]:
             {"name": f"{tag} deadline misses", "unit": "ticks", "median": s["deadline_misses"], "p99": s["deadline_misses"],
              "n": ticks, "target": miss_target if miss_target == "0" else "< 0.1 % of ticks", "note": note},
             {"name": f"{tag} deadline misses", "unit": "% of ticks", "median": 100.0 * s["deadline_misses"] / ticks,
-             "p99": 100.0 * s["deadline_misses"] / ticks, "n": ticks, "target": "0" if rate == 500 else "< 0.1", "note": note},
+             "p99": 100.0 * s["deadline_misses"] / ticks, "n": ticks, "target": "0" if rate == 500 else "< 0.1",
+             "note": note + "; by cause: {late_start} started after their slot ended (data read late), {overrun} ran past it".format(**s["deadline_misses_by_cause"])},
+            {"name": f"{tag} wake-up: set complete -> tick start", "unit": "ms", "median": s["wake_ms"]["p50"], "p99": s["wake_ms"]["p99"], "n": s["wake_ms"]["n"],
+             "note": "newest input frame's bus timestamp to the start of the tick that solves it (last 4096 fresh ticks); "
+                     f"max {s['wake_ms']['max']} ms" if s["wake_ms"]["max"] is None else f"newest input frame's bus timestamp to the start of the tick that solves it (last 4096 fresh ticks); max {s['wake_ms']['max']:.3f} ms"},
             {"name": f"{tag} rate achieved", "unit": "Hz", "median": s["rate_achieved_hz"], "p99": s["rate_achieved_hz"], "n": ticks, "note": note},
             {"name": f"{tag} latency input->pose frames", "unit": "ms", "median": lat["p50"], "p99": lat["p99"], "n": lat["n"],
              "target": "p99 <= 1", "note": note + f"; max {lat['max']:.3f} ms" if lat["max"] is not None else note},

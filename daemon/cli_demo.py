@@ -298,6 +298,8 @@ def run_demo(
         "rate_achieved_hz": (daemon.state.diag.ticks - daemon.extra_ticks) / daemon.loop_wall if daemon.loop_wall else 0.0,
         "extra_ticks": daemon.extra_ticks,
         "deadline_misses": d["deadline_misses"],
+        "deadline_misses_by_cause": d["deadline_misses_by_cause"],
+        "wake_ms": d["wake_ms"],
         "skipped_slots": d["skipped_slots"],
         "status_counts": d["status_counts"],
         "latency_ms": {**_pct(latencies, 1e3), "window": d["latency_ms"]},

@@ -214,6 +214,8 @@ class Diagnostics:
     valid_ticks: int = 0
     continuity_ticks: int = 0
     deadline_misses: int = 0
+    misses_late_start: int = 0
+    misses_overrun: int = 0
     skipped_slots: int = 0
     measurement_errors: int = 0
     solver_errors: int = 0
@@ -223,9 +225,11 @@ class Diagnostics:
     jitter: Window = field(init=False)
     tick_cpu: Window = field(init=False)
     phase: Window = field(init=False)
+    wake: Window = field(init=False)
 
     def __post_init__(self) -> None:
         self.phase = Window(self.window)
+        self.wake = Window(self.window)
         self.solve_time = Window(self.window)
         self.latency = Window(self.window)
         self.jitter = Window(self.window)

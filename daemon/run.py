@@ -569,6 +569,7 @@ class Daemon:
                 # slides the grid back over a few ticks.
                 phase = (arrival - (t0 + j * T)) / T
                 d.phase.push(phase)
+                d.wake.push(now - arrival)
                 shift = PHASE_GAIN * max(-0.5, min(0.5, phase - PHASE_TARGET)) * T
                 t0 += shift
                 self.phase_shift += shift
@@ -594,6 +595,12 @@ class Daemon:
             last_served = max(last_served, j)
             if end > slot_end and not extra:
                 d.deadline_misses += 1
+                # why: the tick began after its slot had ended (the loop read its data late)
+                # or began in time and ran past the end
+                if now >= slot_end:
+                    d.misses_late_start += 1
+                else:
+                    d.misses_overrun += 1
                 self.recent_misses.append(
                     {
                         "time": time.time(),
@@ -703,6 +710,7 @@ class Daemon:
             "stale_ticks": d.stale_ticks,
             "no_data_ticks": d.no_data_ticks,
             "deadline_misses": d.deadline_misses,
+            "deadline_misses_by_cause": {"late_start": d.misses_late_start, "overrun": d.misses_overrun},
             "skipped_slots": d.skipped_slots,
             "extra_ticks": self.extra_ticks,
             "recent_misses": list(self.recent_misses),
@@ -736,6 +744,7 @@ class Daemon:
             "solve_time_ms": d.solve_time.summary(1e3),
             "jitter_ms": d.jitter.summary(1e3),
             "set_phase": d.phase.summary(1.0),
+            "wake_ms": d.wake.summary(1e3),
             "phase_shift_ms": self.phase_shift * 1e3,
             "tick_cpu_ms": d.tick_cpu.summary(1e3),
             "watchdog": {"interval_s": self.notifier.watchdog_interval, "sent": self.notifier.sent, "failures": self.notifier.failures},

@@ -248,7 +248,11 @@ def test_watchdog_only_while_ticks_are_on_time(short_dir: Path) -> None:
             dt.hook = None
             during = [p for p in pings if slow_from <= p <= slow_to]
             assert during == []
-            assert dt.daemon.state.diag.deadline_misses - misses0 >= 50
+            d = dt.daemon.state.diag
+            assert d.deadline_misses - misses0 >= 50
+            # each miss has one cause; a 3 ms stall inside 2 ms slots gives both
+            assert d.misses_late_start + d.misses_overrun == d.deadline_misses
+            assert d.misses_overrun >= 1 and d.misses_late_start >= 1
             end = time.monotonic() + 10
             while not any(p > slow_to for p in pings) and time.monotonic() < end:
                 time.sleep(0.01)
