@@ -1,7 +1,8 @@
 """The daemon's pure core: coherent sample sets, stale/no_data, ambiguity policy, caching.
 
 No bus and no clock: frames and times are invented; the solver is a stand-in
-where the test is about the loop's decisions, not about solving.
+where the test is about the loop's decisions, not about solving (the last test
+runs the real solver on the Fig. 3 machine, where every solve is ambiguous).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from hexapose.daemon.config import config_from_dict
@@ -247,3 +249,43 @@ def test_measurement_built_from_names(tmp_path: Path) -> None:
     assert set(m.angles) == set(g.encoders)
     for leg in m.angles:
         assert m.angles[leg][0] == pytest.approx(ref.angles[leg][0])
+
+
+# ----------------------------------------------------------------------------- continuity with the real solver
+
+
+def _fig3_pose(g: Geometry, angle: float, dx: float = 0.0) -> Pose:
+    """A pose of the paper's Fig. 3 machine: four_angles gives it and its mirror twin."""
+    from hexapose.solvers.rotation import axis_angle_matrix
+
+    p = g.home_position + np.array([dx, -0.2, 0.0])
+    B1, B2 = p + g.B[0], p + g.B[1]
+    Rm = axis_angle_matrix(B2 - B1, angle)
+    return Pose.from_matrix(Rm @ (p - B1) + B1, Rm)
+
+
+def test_continuity_tracks_through_real_ambiguous_solves() -> None:
+    """Fig. 3 machine, the real solver: every solve is ambiguous (the pose and its mirror twin);
+    with a recent valid pose the daemon publishes the candidate next to it, flagged, and
+    keeps tracking from tick to tick; without one nothing is valid."""
+    c = cfg(geometry={"example": "fig3-exception"}, solver={"ambiguity": "continuity"})
+    g = c.geometry.geometry
+    T = c.loop.period
+    st = DaemonState.from_config(c)  # the real solve()
+    poses = [_fig3_pose(g, 0.12, dx=k * 2e-4) for k in range(4)]  # 0.2 mm per tick
+    _, out = step(st, [(f, 0.0) for f in home_frames(g, 1, poses[0])], now=0.0)
+    assert out.status == "ambiguous" and not out.valid and out.pose is None
+    assert out.solution is not None and len(out.solution.candidates) == 2
+    # the daemon's memory of the previous tick's valid pose (as if it had been tracking)
+    st.last_valid_pose, st.last_valid_time = _fig3_pose(g, 0.12, dx=-2e-4), 0.0
+    for k, truth in enumerate(poses[1:], start=1):
+        _, out = step(st, [(f, k * T) for f in home_frames(g, 1 + k, truth)], now=k * T)
+        assert out.status == "ambiguous" and out.valid and out.continuity, k
+        dp, ang = out.pose.distance(truth)  # type: ignore[union-attr]
+        assert dp < 1e-9 and ang < 1e-9, k
+        assert st.last_valid_pose is out.pose  # the next tick continues from this one
+    # a previous pose on the twin's branch: continuity follows that branch (why it is flagged)
+    twin = next(cd for cd in out.solution.candidates if cd.distance(poses[-1])[0] > 1e-3)  # type: ignore[union-attr]
+    st.last_valid_pose, st.last_valid_time = twin, 4 * T
+    _, out = step(st, [(f, 5 * T) for f in home_frames(g, 6, poses[-1])], now=5 * T)
+    assert out.valid and out.continuity and out.pose.distance(twin)[0] < 1e-9  # type: ignore[union-attr]
