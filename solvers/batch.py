@@ -37,7 +37,9 @@ UNIQUE, AMBIGUOUS, DEGENERATE, INCONSISTENT, NO_SOLUTION = 0, 1, 2, 3, 4
 CHUNK = 4096
 """Rows solved per vectorised pass: small enough that the temporaries stay in cache."""
 FAST_CHUNK = 8192
-"""Rows per pass of the four_angles fast path (fewer temporaries per row; measured best of 2k..16k)."""
+"""Rows per pass of the four_angles fast path, one thread (measured best of 2k..16k)."""
+FAST_CHUNK_THREADS = 16384
+"""Rows per pass of the fast path with threads > 1 (measured: 8192 rows gain nothing from a second thread)."""
 OK = -1
 
 
@@ -1084,17 +1086,22 @@ def _fast_consts(C: K.Consts, i: int, j: int) -> _FastConsts:
     return fc
 
 
+_UP = (0, 6, 11, 15, 18, 20)
+"""Row offsets of the packed upper triangle of a 6x6 normal matrix (21 entries)."""
+
+
 def _chol6(N: Array, g: Array) -> tuple[Array, Array]:
     """Component-major 6x6 Cholesky solve N x = g for K systems at once: x (6, K), ok (K,).
 
-    N (6, 6, K): only the upper triangle N[a, b], b >= a, is read.  Same
+    N (21, K): the upper triangle packed by rows, N[a, b] (b >= a) = N[_UP[a] + b - a].  Same
     algorithm, order of operations and singularity test as _chol_solve_T /
     kernel.solve_normal (a pivot <= 1e-14 x the largest diagonal entry: not
     ok), written as in-place whole-column operations with one scratch column
     (no temporaries, no copies of the factor).
     """
-    K_ = N.shape[2]
-    tol = np.maximum(np.maximum(np.maximum(N[0, 0], N[1, 1]), np.maximum(N[2, 2], N[3, 3])), np.maximum(N[4, 4], N[5, 5]))
+    K_ = N.shape[1]
+    dg = [N[_UP[a]] for a in range(6)]
+    tol = np.maximum(np.maximum(np.maximum(dg[0], dg[1]), np.maximum(dg[2], dg[3])), np.maximum(dg[4], dg[5]))
     tol *= 1e-14
     Lc = np.empty((6, 6, K_))  # Lc[i, j] = L[i, j], lower triangle
     inv = np.empty((6, K_))
@@ -1102,7 +1109,7 @@ def _chol6(N: Array, g: Array) -> tuple[Array, Array]:
     tmp = np.empty(K_)
     for j in range(6):
         s = Lc[j, j]
-        s[:] = N[j, j]
+        s[:] = dg[j]
         for k in range(j):
             np.multiply(Lc[j, k], Lc[j, k], out=tmp)
             s -= tmp
@@ -1113,7 +1120,7 @@ def _chol6(N: Array, g: Array) -> tuple[Array, Array]:
         np.divide(1.0, s, out=ij)
         for i in range(j + 1, 6):
             t = Lc[i, j]
-            t[:] = N[j, i]
+            t[:] = N[_UP[j] + i - j]
             for k in range(j):
                 np.multiply(Lc[i, k], Lc[j, k], out=tmp)
                 t -= tmp
@@ -1191,16 +1198,23 @@ def _lin_s(C: K.Consts, fc: _FastConsts, meas: Array, X: Array, full: bool = Tru
     k1 = wE * h / r2
     k2 = wE * s / (h * r2)
     np.subtract(k1 * U, k2 * (de - s * U), out=J[:3, 8:10])
-    Q = np.concatenate([q, qe, qe], axis=1)  # (3, 10, K): the lever arm of every row
-    np.subtract(Q[1] * J[2], Q[2] * J[1], out=J[3])
-    np.subtract(Q[2] * J[0], Q[0] * J[2], out=J[4])
-    np.subtract(Q[0] * J[1], Q[1] * J[0], out=J[5])
-    # normal equations: upper triangle N[a, a:], one einsum per row (the J[a] are contiguous (10, K) blocks)
-    N = np.empty((6, 6, K_))
+    # rotation columns: lever arm q x the translation column, the six legs, then the four encoders
+    # (t1 and t2 rows of legs i, j as a (2, 2, K) view against q of legs i, j)
+    for a, (u_, v_) in ((3, (1, 2)), (4, (2, 0)), (5, (0, 1))):
+        np.multiply(q[u_], J[v_, :6], out=J[a, :6])
+        J[a, :6] -= q[v_] * J[u_, :6]
+        e4 = J[a, 6:].reshape(2, 2, K_)
+        np.multiply(qe[u_], J[v_, 6:].reshape(2, 2, K_), out=e4)
+        e4 -= qe[v_] * J[u_, 6:].reshape(2, 2, K_)
+    del q, d, qe, de  # cache-warm memory for the normal equations
+    # normal equations: upper triangle packed by rows (N[a, a:] = Np[_UP[a]:_UP[a] + 6 - a]), one einsum per row
+    N = np.empty((21, K_))
     for a in range(6):
-        np.einsum("bnm,nm->bm", J[a:], J[a], out=N[a, a:])
+        np.einsum("bnm,nm->bm", J[a:], J[a], out=N[_UP[a] : _UP[a] + 6 - a])
     g = np.einsum("anm,nm->am", J, res)
+    del J
     dxT, ok = _chol6(N, g)
+    del N
     rr = np.einsum("nm,nm->m", res, res)
     gdx = g[0] * dxT[0]
     for a in range(1, 6):
@@ -1290,21 +1304,26 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
     cz = mz + (al * ez - Ak[2])
     G_ = cx * gx + cy * gy + cz * gz
     H_ = cx * hx + cy * hy + cz * hz
-    A = G_ * G_ + H_ * H_
-    A *= fc.d2
-    np.sqrt(A, out=A)
-    A *= 2.0
+    A2 = G_ * G_ + H_ * H_
+    A2 *= fc.d2
+    A2 *= 4.0  # A^2, A = 2 sqrt((G^2 + H^2) d^2)
     rho = Lc[fc.ks]
-    c = rho * rho - (cx * cx + cy * cy + cz * cz) - fc.d2
-    ratio = c / A
-    # quality (1 - ratio^2) A^2 / rho^2; a leg with A = 0 or |ratio| > 1 has no real root pair
-    qual = 1.0 - ratio * ratio
-    qual *= A * A / (rho * rho)
-    qual[~((A > 0.0) & (np.abs(ratio) <= 1.0))] = -np.inf
+    c = cx * cx + cy * cy + cz * cz
+    np.subtract(rho * rho, c, out=c)
+    c -= fc.d2
+    # quality (1 - ratio^2) A^2 / rho^2 = (A^2 - c^2) / rho^2 (ratio = c / A); a leg with
+    # A = 0 or |ratio| > 1 has no real root pair.  The sqrt and the ratio only for the chosen leg.
+    c2 = c * c
+    qual = A2 - c2
+    qual /= rho * rho
+    qual[~((A2 > 0.0) & (c2 <= A2))] = -np.inf
     best = np.argmax(qual, axis=0)
     cols = np.arange(M)
     irregular |= ~np.isfinite(qual[best, cols])
-    G_, H_, ratio = G_[best, cols], H_[best, cols], ratio[best, cols]
+    G_, H_ = G_[best, cols], H_[best, cols]
+    ratio = c[best, cols] / np.sqrt(A2[best, cols])
+    # free the stacked (no, M) temporaries now: the allocator hands the same, cache-warm memory to what follows
+    del cx, cy, cz, A2, c, c2, qual
     kbest = fc.ks[best]
     cchi, schi = fc.cchi[best], fc.schi[best]
     s = np.sqrt(np.maximum(0.0, 1.0 - ratio * ratio))
@@ -1324,12 +1343,24 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
     er, gr, hr, mid = (ex, ey, ez), (gx, gy, gz), (hx, hy, hz), (mx, my, mz)
     X2 = np.empty((_POSE, 2, M))  # both candidates: slot 0 = base + half, slot 1 = base - half
     for r in range(3):
-        X2[r] = (mid[r] - fm * er[r]) - cp * (gm * gr[r] + hm * hr[r]) - sp * (gm * hr[r] - hm * gr[r])
+        # E2 = cos(phi) g + sin(phi) h, E3 = cos(phi) h - sin(phi) g; R_rc = e_r f_c + E2_r g_c + E3_r h_c
+        E2 = cp * gr[r]
+        E2 += sp * hr[r]
+        E3 = cp * hr[r]
+        E3 -= sp * gr[r]
         for c_ in range(3):
             o = X2[3 + 3 * r + c_]
-            np.multiply(cp, gr[r] * g3[c_] + hr[r] * h3[c_], out=o)
-            o += sp * (hr[r] * g3[c_] - gr[r] * h3[c_])
+            np.multiply(E2, g3[c_], out=o)
+            o += E3 * h3[c_]
             o += er[r] * f3[c_]
+        # p_r = Mid_r - (R m)_r = Mid_r - e_r (f.m) - E2_r (g.m) - E3_r (h.m)
+        pr = X2[r]
+        np.multiply(E2, -gm, out=pr)
+        pr -= E3 * hm
+        pr += mid[r] - fm * er[r]
+    # free the closed form's columns (cache-warm memory for the gate and the linearisation)
+    del er, gr, hr, mid, ex, ey, ez, gx, gy, gz, hx, hy, hz, mx, my, mz, cp, sp, E2, E3, Bix, Biy, Biz, Bjx, Bjy, Bjz
+    del aX, aY, aZ, c0_, c1_, kx, ky, kz, inv, Dm, ca, sa, cb, sb, cbr, sbr, cbs, sbs, rinv, G_, H_, cchi, schi, s, ratio, pr, o
     # --- gate (solving._gated): the lengths the closed form did not use, (no, 2, M) at once
     kappa = 5.0 * np.maximum(1.0, cond)
     sig_e = kappa / C.wE
@@ -1355,6 +1386,7 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
     gated = np.any(np.abs(rk) > lim, axis=0)
     rk *= rk
     rr = rk.sum(axis=0)
+    del dd, rk, q
     ga, gb = gated[0], gated[1]
     rra, rrb = rr[0], rr[1]
     both = ga & gb
@@ -1364,6 +1396,7 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
     # --- linearise: set 1 = each row's first kept candidate, set 2 = the b of rows keeping both
     X1 = np.where(ga, X2[:, 1], X2[:, 0])
     l1 = _lin_s(C, fc, meas, X1)
+    del X1
     two = np.nonzero(~ga & ~gb)[0]
     l2 = _lin_s(C, fc, meas[:, two], X2[:, 1][:, two]) if two.size else None
     # scores: rr if the step leaves the branch, else chi2_lin; a gated candidate: its raw rr
@@ -1395,8 +1428,10 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
         f2 = np.nonzero(from_2[two])[0]
         b_dx[:, two[f2]] = l2["dx"][:, f2]
         b_chi2[two[f2]] = l2["chi2"][f2]
+    del l1, l2, X2
     if refine:
         X = Xbest
+        del Xbest
         its = np.zeros(M, dtype=np.int64)
         acc = np.zeros(M)
         rho_min = np.maximum(1e-3, np.minimum(np.minimum(np.minimum(Lc[0], Lc[1]), np.minimum(Lc[2], Lc[3])), np.minimum(Lc[4], Lc[5])))
@@ -1405,6 +1440,8 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
         dx = b_dx
         for it in range(max_iter):
             Xn = _rotate_left_f(dx, X if a is None else X[:, a])
+            if a is None:
+                del X  # the old block: memory for the next allocation
             s = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2] + e2 * (dx[3] * dx[3] + dx[4] * dx[4] + dx[5] * dx[5])
             np.sqrt(s, out=s)
             if a is None:
@@ -1548,10 +1585,14 @@ def solve_batch(
     P = np.zeros((N, 0)) if passive is None else np.asarray(passive, dtype=float).reshape(N, -1)
     if P.shape[1] > npg:
         raise MeasurementError(f"passive: {P.shape[1]} passive lengths but the geometry has {npg} passive legs")
-    bad = ~np.all(np.isfinite(L) & (L > 0), axis=1) | ~np.all(np.isfinite(P) & (P > 0), axis=1)
-    if np.any(bad):
+    # whole-array tests first (a row-wise reduce over 6 columns is slow); the row is named only on failure
+    good = (L > 0) & (L < np.inf)
+    if not (np.all(good) and np.all((P > 0) & (P < np.inf))):
+        bad = ~np.all(np.isfinite(L) & (L > 0), axis=1) | ~np.all(np.isfinite(P) & (P > 0), axis=1)
         raise MeasurementError(f"row {int(np.nonzero(bad)[0][0])}: lengths must be finite positive metres")
-    t2_bad = np.isfinite(T2) & ~np.isfinite(T1)
+    h1 = np.isfinite(T1)
+    h2 = np.isfinite(T2)
+    t2_bad = h2 & ~h1
     if np.any(t2_bad):
         raise MeasurementError(f"row {int(np.nonzero(np.any(t2_bad, axis=1))[0][0])}: t2 without t1")
 
@@ -1562,8 +1603,6 @@ def solve_batch(
         refined=np.zeros(N, dtype=bool), n_candidates=np.zeros(N, dtype=np.int64),
         worst=np.full(N, "", dtype=object), alt_position=np.full((N, 3), np.nan), alt_quaternion=np.full((N, 4), np.nan),
     )  # fmt: skip
-    h1 = np.isfinite(T1)
-    h2 = np.isfinite(T2)
     if N == 0 or (np.all(h1 == h1[0]) and np.all(h2 == h2[0])):  # one sensor pattern (the common case)
         keys, inverse = np.zeros(1), np.zeros(N, dtype=np.intp)
     else:
@@ -1572,7 +1611,11 @@ def solve_batch(
     chunks = []
     for gk in range(keys.shape[0]):
         members = np.arange(N) if keys.shape[0] == 1 else np.nonzero(inverse == gk)[0]
-        size = FAST_CHUNK if _fast_group(C, geometry, L, T1, T2, P, h1, h2, npg, method, legs, members[0], residuals) else CHUNK
+        size = CHUNK
+        if _fast_group(C, geometry, L, T1, T2, P, h1, h2, npg, method, legs, members[0], residuals):
+            # with threads, longer chunks: each numpy call then runs long enough without the GIL
+            # for the other thread to work meanwhile (at 8192 rows 2 threads gain nothing)
+            size = FAST_CHUNK_THREADS if _threads(threads, 2) > 1 and members.size > FAST_CHUNK else FAST_CHUNK
         chunks.extend(members[c : c + size] for c in range(0, members.size, size))
     res_arr = None
     if residuals and keys.shape[0] == 1 and N:
