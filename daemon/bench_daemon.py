@@ -11,64 +11,89 @@ Figures per rate: deadline misses (count and % of ticks), rate achieved,
 input-to-output latency (newest input frame's receive timestamp -> pose frames
 sent, p50/p99), loop-thread CPU per tick (``time.thread_time``), daemon CPU in
 % of one core (process CPU minus the simulator thread's, plus the recorder's child
-process, over wall time: loop, recorder and status together), stale ticks.  ``quick``: 2 s per rate.
+process, over wall time: loop, recorder and status together), stale ticks, misses by
+cause and the wake-up time (set complete -> tick start).  Each rate runs twice: normal
+scheduling (the default unit), then with the loop thread at SCHED_FIFO 50 (``loop.
+sched_priority``, as the real-time drop-in; needs root or CAP_SYS_NICE, skipped
+otherwise; its figures are named "... SCHED_FIFO 50 ...").  ``quick``: 2 s per run.
 """
 
 from __future__ import annotations
 
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
 
-def _scenario(rate: float, fd: bool, duration: float) -> dict[str, Any]:
+REALTIME_PRIORITY = 50
+"""SCHED_FIFO priority of the loop thread in the real-time variant (as the systemd drop-in)."""
+
+
+def _scenario(rate: float, fd: bool, duration: float, sched_priority: int = 0) -> dict[str, Any]:
     from .cli_demo import run_demo
 
     logs = Path(tempfile.mkdtemp(prefix="hexapose-bench-"))
     try:
-        return run_demo(duration=duration, rate=rate, fd=fd, record=True, logs=logs, consumer=False)
+        return run_demo(duration=duration, rate=rate, fd=fd, record=True, logs=logs, consumer=False,
+                        config_overrides={"loop": {"sched_priority": sched_priority}} if sched_priority else None)
     finally:
         shutil.rmtree(logs, ignore_errors=True)
 
 
 def run(quick: bool) -> list[dict[str, Any]]:
+    """Each rate twice: normal scheduling (the default unit), then the loop thread at
+    SCHED_FIFO 50 (the real-time drop-in; skipped where the process may not use it)."""
+    from hexapose.solvers.errors import HexaposeError
+
     duration = 2.0 if quick else 60.0
     out: list[dict[str, Any]] = []
     for rate, fd, miss_target in ((500.0, False, "0"), (1000.0, True, "< 0.1 %")):
-        s = _scenario(rate, fd, duration)
-        tag = f"{rate:g} Hz"
-        ticks = max(1, s["ticks"])
-        rec = s["recorder"]
-        note = (
-            f"{s['transport']}, simulator thread in-process, recording {rec.get('state')} "
-            f"({rec.get('dropped', 0)} dropped), {duration:g} s, {s['ticks']} ticks"
-        )
-        lat = s["latency_ms"]
-        cpu = s["tick_cpu_ms"]  # the daemon's sliding window: the last 4096 ticks
-        daemon_cpu_s = s["process_cpu_s"] - (s["sim_cpu_s"] if s["sim_cpu_s"] == s["sim_cpu_s"] else 0.0) + s["recorder_process_cpu_s"]
-        per_tick_all_us = 1e6 * daemon_cpu_s / ticks
-        out += [
-            {"name": f"{tag} deadline misses", "unit": "ticks", "median": s["deadline_misses"], "p99": s["deadline_misses"],
-             "n": ticks, "target": miss_target if miss_target == "0" else "< 0.1 % of ticks", "note": note},
-            {"name": f"{tag} deadline misses", "unit": "% of ticks", "median": 100.0 * s["deadline_misses"] / ticks,
-             "p99": 100.0 * s["deadline_misses"] / ticks, "n": ticks, "target": "0" if rate == 500 else "< 0.1",
-             "note": note + "; by cause: {late_start} started after their slot ended (data read late), {overrun} ran past it".format(**s["deadline_misses_by_cause"])},
-            {"name": f"{tag} wake-up: set complete -> tick start", "unit": "ms", "median": s["wake_ms"]["p50"], "p99": s["wake_ms"]["p99"], "n": s["wake_ms"]["n"],
-             "note": "newest input frame's bus timestamp to the start of the tick that solves it (last 4096 fresh ticks); "
-                     f"max {s['wake_ms']['max']} ms" if s["wake_ms"]["max"] is None else f"newest input frame's bus timestamp to the start of the tick that solves it (last 4096 fresh ticks); max {s['wake_ms']['max']:.3f} ms"},
-            {"name": f"{tag} rate achieved", "unit": "Hz", "median": s["rate_achieved_hz"], "p99": s["rate_achieved_hz"], "n": ticks, "note": note},
-            {"name": f"{tag} latency input->pose frames", "unit": "ms", "median": lat["p50"], "p99": lat["p99"], "n": lat["n"],
-             "target": "p99 <= 1", "note": note + f"; max {lat['max']:.3f} ms" if lat["max"] is not None else note},
-            {"name": f"{tag} loop CPU per tick", "unit": "us", "median": 1e3 * (cpu["p50"] or 0.0), "p99": 1e3 * (cpu["p99"] or 0.0),
-             "n": cpu["n"], "note": "time.thread_time of the loop thread around one tick (solve, encode, send, record); "
-                                    f"mean incl. receiving {1e6 * s['loop_cpu_percent'] / 100.0 / rate:.0f} us"},
-            {"name": f"{tag} daemon CPU", "unit": "% of one core", "median": s["daemon_cpu_percent"], "p99": s["daemon_cpu_percent"],
-             "target": "<= 50" if rate == 1000 else "", "note": f"process CPU minus the simulator thread's, plus the recorder's child process ({100.0 * s['recorder_process_cpu_s'] / max(1e-9, s['duration_s']):.1f} %); loop thread alone {s['loop_cpu_percent']:.1f} %"},
-            {"name": f"{tag} daemon CPU per tick", "unit": "us", "median": per_tick_all_us, "p99": per_tick_all_us, "n": ticks,
-             "target": f"<= {0.5e6 / rate:.0f}" if rate == 1000 else "",
-             "note": f"all daemon threads (loop, recorder, status) / ticks; x {rate:g} Hz = {per_tick_all_us * rate / 1e4:.1f} % of one core at the nominal rate"},
-            {"name": f"{tag} stale ticks", "unit": "ticks", "median": s["status_counts"].get("stale", 0), "p99": s["status_counts"].get("stale", 0), "n": ticks,
-             "note": f"statuses {s['status_counts']}; simulator late_skipped {s['sim']['late_skipped']}, max late {s['sim']['max_late_ms']:.2f} ms"},
-        ]
+        out += _figures(_scenario(rate, fd, duration), rate, f"{rate:g} Hz", duration, miss_target)
+        try:
+            s = _scenario(rate, fd, duration, REALTIME_PRIORITY)
+        except HexaposeError as exc:
+            print(f"bench daemon: real-time variant skipped: {exc}", file=sys.stderr)
+            continue
+        rt = _figures(s, rate, f"{rate:g} Hz SCHED_FIFO {REALTIME_PRIORITY}", duration, miss_target)
+        keep = ("deadline misses", "wake-up", "latency", "daemon CPU", "stale ticks")
+        out += [f for f in rt if any(k in f["name"] for k in keep) and "per tick" not in f["name"]]
     return out
+
+
+def _figures(s: dict[str, Any], rate: float, tag: str, duration: float, miss_target: str) -> list[dict[str, Any]]:
+    ticks = max(1, s["ticks"])
+    rec = s["recorder"]
+    note = (
+        f"{s['transport']}, simulator thread in-process, recording {rec.get('state')} "
+        f"({rec.get('dropped', 0)} dropped), {duration:g} s, {s['ticks']} ticks"
+    )
+    lat = s["latency_ms"]
+    w = s["wake_ms"]
+    cpu = s["tick_cpu_ms"]  # the daemon's sliding window: the last 4096 ticks
+    daemon_cpu_s = s["process_cpu_s"] - (s["sim_cpu_s"] if s["sim_cpu_s"] == s["sim_cpu_s"] else 0.0) + s["recorder_process_cpu_s"]
+    per_tick_all_us = 1e6 * daemon_cpu_s / ticks
+    return [
+        {"name": f"{tag} deadline misses", "unit": "ticks", "median": s["deadline_misses"], "p99": s["deadline_misses"],
+         "n": ticks, "target": miss_target if miss_target == "0" else "< 0.1 % of ticks", "note": note},
+        {"name": f"{tag} deadline misses", "unit": "% of ticks", "median": 100.0 * s["deadline_misses"] / ticks,
+         "p99": 100.0 * s["deadline_misses"] / ticks, "n": ticks, "target": "0" if rate == 500 else "< 0.1",
+         "note": note + "; by cause: {late_start} started after their slot ended (data read late), {overrun} ran past it".format(**s["deadline_misses_by_cause"])},
+        {"name": f"{tag} wake-up: set complete -> tick start", "unit": "ms", "median": w["p50"], "p99": w["p99"], "n": w["n"],
+         "note": "newest input frame's bus timestamp to the start of the tick that solves it (last 4096 fresh ticks)"
+                 + (f"; max {w['max']:.3f} ms" if w["max"] is not None else "")},
+        {"name": f"{tag} rate achieved", "unit": "Hz", "median": s["rate_achieved_hz"], "p99": s["rate_achieved_hz"], "n": ticks, "note": note},
+        {"name": f"{tag} latency input->pose frames", "unit": "ms", "median": lat["p50"], "p99": lat["p99"], "n": lat["n"],
+         "target": "p99 <= 1", "note": note + f"; max {lat['max']:.3f} ms" if lat["max"] is not None else note},
+        {"name": f"{tag} loop CPU per tick", "unit": "us", "median": 1e3 * (cpu["p50"] or 0.0), "p99": 1e3 * (cpu["p99"] or 0.0),
+         "n": cpu["n"], "note": "time.thread_time of the loop thread around one tick (solve, encode, send, record); "
+                                f"mean incl. receiving {1e6 * s['loop_cpu_percent'] / 100.0 / rate:.0f} us"},
+        {"name": f"{tag} daemon CPU", "unit": "% of one core", "median": s["daemon_cpu_percent"], "p99": s["daemon_cpu_percent"],
+         "target": "<= 50" if rate == 1000 else "", "note": f"process CPU minus the simulator thread's, plus the recorder's child process ({100.0 * s['recorder_process_cpu_s'] / max(1e-9, s['duration_s']):.1f} %); loop thread alone {s['loop_cpu_percent']:.1f} %"},
+        {"name": f"{tag} daemon CPU per tick", "unit": "us", "median": per_tick_all_us, "p99": per_tick_all_us, "n": ticks,
+         "target": f"<= {0.5e6 / rate:.0f}" if rate == 1000 else "",
+         "note": f"all daemon threads (loop, recorder, status) / ticks; x {rate:g} Hz = {per_tick_all_us * rate / 1e4:.1f} % of one core at the nominal rate"},
+        {"name": f"{tag} stale ticks", "unit": "ticks", "median": s["status_counts"].get("stale", 0), "p99": s["status_counts"].get("stale", 0), "n": ticks,
+         "note": f"statuses {s['status_counts']}; simulator late_skipped {s['sim']['late_skipped']}, max late {s['sim']['max_late_ms']:.2f} ms"},
+    ]

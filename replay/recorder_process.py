@@ -442,6 +442,8 @@ def child_main(fd: int) -> int:
     for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(s, signal.SIG_IGN)  # the parent decides when recording ends
     try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:  # inherited from a real-time loop thread
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         os.nice(CHILD_NICE)
     except OSError:
         pass
