@@ -45,12 +45,14 @@ class Pose:
     def __getattr__(self, name: str) -> Any:
         # Reached only for attributes not set yet, i.e. a _deferred pose's arrays before first use.
         d = self.__dict__
-        build = d.get("_build")
-        if build is None or name not in ("position", "quaternion", "_R"):
-            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
-        d["position"], d["quaternion"], d["_R"] = build()
-        del d["_build"]
-        return d[name]
+        if name in ("position", "quaternion", "_R"):
+            build = d.get("_build")
+            if build is not None:
+                d["position"], d["quaternion"], d["_R"] = build()  # pure: a racing thread sets the same arrays
+                d.pop("_build", None)
+            if name in d:  # also when another thread has just materialised it
+                return d[name]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     @property
     def rotation(self) -> Array:
