@@ -12,7 +12,9 @@ assembling them as they arrive) and runs exactly one tick:
   serves the slot its data arrived in (by the frames' bus timestamps), so a
   set read late is a miss of that slot's deadline.
   The slot phase is locked to the sensors (sets complete ~1/4 into a slot,
-  corrected by at most 5 % of T per tick), so each set is solved right away;
+  corrected by at most 5 % of T per tick; the first set, and the first after
+  more than 10 slots without one, snaps the grid to it), so each set is solved
+  right away;
 - trigger "deadline": at the start of the slot.
 
 A tick that ends after its slot's end is a deadline miss; the schedule then
@@ -63,6 +65,8 @@ MIN_GAP = 0.25
 """trigger "data": fraction of T that at least separates two ticks."""
 PHASE_TARGET = 0.25
 """trigger "data": where in its slot (fraction of T) a sample set should complete."""
+RELOCK_SLOTS = 10
+"""trigger "data": a new set after this many slots without one re-acquires the phase (snaps the grid to it)."""
 PHASE_GAIN = 0.1
 """Fraction of the phase error corrected per tick (the correction is also capped at 5 % of T)."""
 
@@ -133,6 +137,7 @@ class Daemon:
         self.bus_error_log: deque[tuple[float, str]] = deque(maxlen=8)
         self.recent_misses: deque[dict[str, float]] = deque(maxlen=16)
         self.phase_shift = 0.0  # s, sum of the phase-lock corrections of the slot grid
+        self.phase_acquisitions = 0  # grid snapped to a set's arrival (start, sensors back after a gap)
         self.extra_ticks = 0  # new sets that came after their slot's stale check: a second tick of that slot
         self._wall_offset = time.time() - time.monotonic()  # bus timestamps (wall clock) -> monotonic
         self._backoff = config.bus.reopen_min_s
@@ -562,6 +567,7 @@ class Daemon:
                 rx = latest.newest_rx - self._wall_offset
                 arrival = rx if (latest.newest_rx > 0 and abs(rx - latest.completed) < 1.0) else latest.completed
                 j = min(k, max(last_fresh + 1, int((arrival - t0) // T)))
+                locked = last_fresh >= 0 and j - last_fresh <= RELOCK_SLOTS
                 last_fresh, last_fresh_time = j, now
                 # Phase lock: sets arrive ~1/4 into the slot they serve, so each is solved
                 # right away.  Bounded correction (<= 5 % of T): deadlines stay absolute.  A
@@ -570,7 +576,14 @@ class Daemon:
                 phase = (arrival - (t0 + j * T)) / T
                 d.phase.push(phase)
                 d.wake.push(now - arrival)
-                shift = PHASE_GAIN * max(-0.5, min(0.5, phase - PHASE_TARGET)) * T
+                if locked:
+                    shift = PHASE_GAIN * max(-0.5, min(0.5, phase - PHASE_TARGET)) * T
+                else:
+                    # acquisition (the first set, or sensors back after a gap): put this arrival
+                    # at the target phase at once; slewing 5 % of T per tick would take a dozen
+                    # ticks with sets late in their slots, each a likely miss
+                    shift = (phase - PHASE_TARGET) * T
+                    self.phase_acquisitions += 1
                 t0 += shift
                 self.phase_shift += shift
             self._record(out, t_send)
@@ -746,6 +759,7 @@ class Daemon:
             "set_phase": d.phase.summary(1.0),
             "wake_ms": d.wake.summary(1e3),
             "phase_shift_ms": self.phase_shift * 1e3,
+            "phase_acquisitions": self.phase_acquisitions,
             "tick_cpu_ms": d.tick_cpu.summary(1e3),
             "watchdog": {"interval_s": self.notifier.watchdog_interval, "sent": self.notifier.sent, "failures": self.notifier.failures},
         }

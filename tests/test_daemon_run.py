@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+import numpy as np
 import pytest
 
 from daemon_support import DaemonThread, Sensors, channel_name, make_config
@@ -285,3 +286,31 @@ def test_error_frames_are_counted_and_give_the_bus_state(can_id: int, data: byte
     assert d.error_frames == 1 and d.frames_received == 1
     assert d.bus_state == state
     assert d.diagnostics()["bus"]["error_frames"] == 1
+
+
+def test_phase_is_acquired_at_start_and_after_a_gap() -> None:
+    """trigger "data": the first set snaps the slot grid to it (no dozen-tick slew with sets
+    late in their slots), tracking then keeps sets near a quarter of their slot, and sensors
+    back after a gap are acquired again."""
+    ch = channel_name()
+    cfg = make_config(ch)
+    g = cfg.geometry.geometry
+    home = Pose(g.home_position, g.home_quaternion)
+    sensors = Sensors(g, ch)
+    try:
+        with DaemonThread(cfg, solve=home_solver(home)) as dt:
+            time.sleep(0.05)  # the loop runs on its own grid before any sensor starts
+            sensors.start()
+            dt.wait_for(lambda t: sum(x.fresh for x in t) > 100)
+            assert dt.daemon.phase_acquisitions == 1
+            phases = dt.daemon.state.diag.phase.values()
+            assert 0.1 < float(np.median(phases[5:])) < 0.4  # PHASE_TARGET = 0.25 of a slot
+            sensors.pause()
+            dt.wait_for(lambda t: t[-1].status == "stale")
+            time.sleep(30 * cfg.loop.period)  # more than RELOCK_SLOTS slots without a set
+            n = sum(x.fresh for x in dt.snapshot())
+            sensors.resume()
+            dt.wait_for(lambda t: sum(x.fresh for x in t) > n + 5)
+            assert dt.daemon.phase_acquisitions == 2
+    finally:
+        sensors.stop()
