@@ -24,22 +24,24 @@ import math
 import re
 import warnings
 from dataclasses import dataclass
+from itertools import repeat
 from typing import Any
 
 import numpy as np
 
 from . import format as fmt
 
-#: One recorded solution record of the daemon's shape, up to the solver's pose.
-#: Groups: sample, fresh, solution status, solution method, position, quaternion.
 _RECORD_RE = re.compile(
-    rb'\{"timestamp":\{"sec":\d+,"nsec":\d+\},"tick":-?\d+,"sample":(-?\d+|null),'
-    rb'"status":"\w*","status_code":-?\d+,"valid":(?:true|false),"continuity":(?:true|false),"fresh":(true|false),'
-    rb'"pose":(?:null|\{"position":\[[^\]]*\],"quaternion":\[[^\]]*\]\}),'
-    rb'"solve_time_s":[^,]*,"latency_s":[^,]*,"age_s":[^,]*,'
-    rb'"solution":\{"status":"(\w+)","method":(?:"(\w*)"|null),"pose":(?:null|\{"position":\[([^\]]*)\],"quaternion":\[([^\]]*)\]\})'
+    rb'\{"timestamp":\{"sec":\d++,"nsec":\d++\},"tick":-?\d++,"sample":(-?\d++|null),'
+    rb'"status":"\w*+","status_code":-?\d++,"valid":(?:true|false),"continuity":(?:true|false),"fresh":(true|false),'
+    rb'"pose":(?:null|\{"position":\[[^\]]*+\],"quaternion":\[[^\]]*+\]\}),'
+    rb'"solve_time_s":[^,]*+,"latency_s":[^,]*+,"age_s":[^,]*+,'
+    rb'"solution":\{"status":"(\w++)","method":(?:"(\w*+)"|null),"pose":(?:null|\{"position":\[([^\]]*+)\],"quaternion":\[([^\]]*+)\]\})'
 )
+"""The daemon's solution record up to the solver's pose (possessive quantifiers: nothing to backtrack into).
+Groups: sample, fresh, solution status, solution method, position, quaternion (None: no pose)."""
 
+_GROUPS = re.Match.groups
 _MSG_BODY = 31  # opcode (1) + record length (8) + channel id (2) + sequence (4) + log and publish time (8 + 8)
 
 
@@ -74,14 +76,14 @@ class RecordedSolves:
         return {"sample": sample, "fresh": True, "solution": {"status": self.status[k], "method": self.method[k], "pose": pose}}
 
 
-def _floats(items: list[bytes], count: int) -> np.ndarray | None:
-    """`count` floats from comma-separated decimal texts, or None when a text is not plain numbers."""
-    if not items:
+def _floats(text: bytes, count: int) -> np.ndarray | None:
+    """`count` floats from comma-separated decimal text, or None when it is not `count` plain numbers."""
+    if not count:
         return np.zeros(0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # numpy warns (does not raise) on text it cannot read to the end
         try:
-            out = np.fromstring(b",".join(items), dtype=np.float64, sep=",")
+            out = np.fromstring(text, dtype=np.float64, sep=",")
         except (ValueError, DeprecationWarning):
             return None
     return out if len(out) == count else None
@@ -107,7 +109,7 @@ def _names(items: tuple[bytes | None, ...]) -> list[str | None]:
 
 def _parse_poses(texts: list[bytes], width: int) -> np.ndarray:
     """(n, width) floats of n comma-separated texts (NaN rows: not `width` plain numbers)."""
-    flat = _floats(texts, width * len(texts))
+    flat = _floats(b",".join(texts), width * len(texts))
     if flat is not None:
         return flat.reshape(-1, width)
     out = np.full((len(texts), width), np.nan)
@@ -138,7 +140,11 @@ def recorded_solves(log: Any) -> RecordedSolves:
             starts = (offs + _MSG_BODY).tolist()
             ends = (offs + 9 + lens).tolist()
             times = idx[:, 0].astype(np.int64).tolist()
-            found = [match(data, s, e) for s, e in zip(starts, ends)]
+            found = list(map(match, repeat(data), starts, ends))
+            if None not in found:  # the daemon's records only: no loop in Python
+                m_times += times
+                m_groups += map(_GROUPS, found)
+                continue
             for t, m, s, e in zip(times, found, starts, ends):
                 if m is not None:
                     m_times.append(t)
@@ -165,15 +171,17 @@ def recorded_solves(log: Any) -> RecordedSolves:
         t_ns = np.asarray(m_times, np.int64)
         statuses: list[str | None] = _names(g_status)
         methods = _names(g_method)
-        has_pose = np.array([p is not None for p in g_pos], bool)
         P = np.full((len(t_ns), 3), np.nan)
         Q = np.full((len(t_ns), 4), np.nan)
-        if has_pose.all():
+        if None not in g_pos:
+            has_pose = np.ones(len(t_ns), bool)
             P, Q = _parse_poses(list(g_pos), 3), _parse_poses(list(g_quat), 4)
-        elif has_pose.any():
+        else:
+            has_pose = np.array([p is not None for p in g_pos], bool)
             w = np.flatnonzero(has_pose).tolist()
-            P[w] = _parse_poses([g_pos[k] for k in w], 3)
-            Q[w] = _parse_poses([g_quat[k] for k in w], 4)
+            if w:
+                P[w] = _parse_poses([g_pos[k] for k in w], 3)
+                Q[w] = _parse_poses([g_quat[k] for k in w], 4)
         if not fresh.all():
             keep = np.flatnonzero(fresh)
             kl = keep.tolist()
