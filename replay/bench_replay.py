@@ -14,6 +14,7 @@ Figures:
 
 from __future__ import annotations
 
+import gc
 import os
 import tempfile
 import time
@@ -28,9 +29,13 @@ def _solve_speed(seconds: float, runs: int = 3) -> dict[str, Any]:
     from .synth import make_log
 
     with tempfile.TemporaryDirectory() as d:
-        path, stand, _ = make_log(d, seconds=seconds, rate=500.0, seed=1)
+        path, stand, samples = make_log(d, seconds=seconds, rate=500.0, seed=1)
+        # the log is on disk: drop the writer's 10^5 objects (the samples' can.Message frames) so
+        # that the collector's walks over them are not counted as replay time
+        del samples
         speeds, solver_share, without = [], [], []
         for _ in range(runs):
+            gc.collect()
             orig = R.solve_sets
             spent = [0.0]
 

@@ -282,12 +282,16 @@ class Log:
         from hexapose.daemon.codec import Codec
 
         raw = self.attachments.get(fmt.ATTACH_DBC)
+        fd = self.fd
         if raw is None:
-            return Codec.from_dbc(fd=self.fd)
+            return Codec.from_dbc(fd=fd)
+        shipped = _shipped_dbc(raw)
+        if shipped is not None:  # the very bytes of a shipped DBC: read that file (no temporary file to write and delete)
+            return Codec.from_dbc(shipped, fd=fd)
         with tempfile.TemporaryDirectory() as d:
             p = Path(d) / "recorded.dbc"
             p.write_bytes(raw)
-            return Codec.from_dbc(p, fd=self.fd)
+            return Codec.from_dbc(p, fd=fd)
 
     # ------------------------------------------------------------------ messages
 
@@ -385,6 +389,20 @@ class Log:
                 out.append((t, loads(mv[off + 31 : off + 9 + length].tobytes())))
         out.sort(key=lambda x: x[0])
         return out
+
+
+def _shipped_dbc(raw: bytes) -> Path | None:
+    """The shipped DBC file whose bytes are `raw`, if any."""
+    from hexapose.dbc import path as dbc_path
+
+    for name in ("hexapose.dbc", "hexapose_fd.dbc"):
+        p = dbc_path(name)
+        try:
+            if p.stat().st_size == len(raw) and p.read_bytes() == raw:
+                return p
+        except OSError:
+            continue
+    return None
 
 
 def apply_sigma_overrides(geometry: Any, solver_cfg: dict[str, Any]) -> Any:

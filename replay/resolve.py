@@ -17,9 +17,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import math
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -389,7 +391,35 @@ def resolve(
     fast=False: always the daemon's Assembler frame by frame; check_inputs:
     also compare each matched set's values with the recorded
     /hexapose/sample_set (parses every sample-set record: slower).
+
+    The cyclic garbage collector is paused meanwhile (see :func:`_gc_paused`).
     """
+    with _gc_paused():
+        return _resolve(log, method, geometry, progress, batch, fast, check_inputs)
+
+
+@contextlib.contextmanager
+def _gc_paused() -> Iterator[None]:
+    """No cyclic garbage collection inside the block (the previous state is restored after).
+
+    A re-solve allocates some 10^5 short-lived container objects (the DBC
+    parser's tokens, one tuple of fields per recorded solve, the solver's
+    lists), which would trigger dozens of collections that each walk every
+    live object of the process (tens of ms on a 20 s log, more in a process
+    that holds much else) and find nothing to free: the numpy arrays that make
+    up the work hold no cycles.  Reference counting still frees everything
+    as usual; only cycles wait for the next collection after the block.
+    """
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
+def _resolve(log: Log, method: str | None, geometry: Any, progress: Callable[[int, int], None] | None, batch: bool, fast: bool, check_inputs: bool) -> Replayed:
     cfg = _config_solver(log)
     recorded_method = cfg.get("method") or log.info.get("method")
     if isinstance(recorded_method, str) and recorded_method.startswith('"'):
