@@ -81,7 +81,7 @@ def _do_info(args: argparse.Namespace) -> int:
 
 
 def _do_solve(args: argparse.Namespace) -> int:
-    from .resolve import AXES, check_method, resolve
+    from .resolve import AXES, check_method, preload, resolve
 
     check_method(args.method)
     geometry = None
@@ -91,6 +91,8 @@ def _do_solve(args: argparse.Namespace) -> int:
         from .logread import apply_sigma_overrides
 
         geometry = Geometry.load(args.geometry) if Path(args.geometry).exists() or "/" in args.geometry else Geometry.example(args.geometry)
+    preload()  # module loading is start-up, not replay: keep it out of the time reported
+
     prog = Progress("decode")
     t0 = time.perf_counter()
     with _open(args.log) as log:
@@ -113,7 +115,7 @@ def _do_solve(args: argparse.Namespace) -> int:
             "rejected": {f"0x{i:03X}:{r}": n for (i, r), n in sorted(rep.rejects.items())},
             "sets": len(rep.sets),
             "statuses": statuses,
-            "recorded_solves_matched": len(rep.matched),
+            "recorded_solves_matched": len(rep.match_set),
             "recorded_solves_unmatched": rep.unmatched,
             "inputs_identical": rep.inputs_identical,
             "batch": rep.batch,
@@ -138,7 +140,7 @@ def _do_solve(args: argparse.Namespace) -> int:
             print("frames rejected: " + ", ".join(f"{k} {v}" for k, v in result["rejected"].items()))
         if rep.matched or rep.unmatched:
             same_in = {True: "yes", False: "NO", None: "not checked"}[rep.inputs_identical]
-            print(f"recorded solves matched: {len(rep.matched)} (unmatched {rep.unmatched}); inputs identical to the recorded sets: {same_in}")
+            print(f"recorded solves matched: {len(rep.match_set)} (unmatched {rep.unmatched}); inputs identical to the recorded sets: {same_in}")
             label = "largest difference to the recorded poses" if same else f"differences {rep.method} - recorded {rep.recorded_method} (largest |.|)"
             print(f"{label} over {d['compared']} poses:")
             print("  " + "  ".join(f"{k} {d['per_axis'][k]:.3g} {'m' if k in AXES[:3] else 'rad'}" for k in AXES))

@@ -499,6 +499,15 @@ def _find_sets(sets: SetTable, sample: np.ndarray, has_sample: np.ndarray, t_ns:
     return found
 
 
+def preload() -> None:
+    """Import what :func:`resolve` loads on first use (the DBC parser, the daemon's assembler, the solvers)."""
+    import cantools  # noqa: F401
+
+    import hexapose.daemon.codec  # noqa: F401
+    import hexapose.daemon.loop  # noqa: F401
+    import hexapose.solvers  # noqa: F401
+
+
 def check_method(method: str | None) -> None:
     known = {"auto", "six_angles", "four_angles", "three_angles", "passive_legs", "lengths_only"}
     if method is not None and method not in known:
