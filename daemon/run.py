@@ -623,7 +623,9 @@ class Daemon:
                         "tick_cpu_ms": (time.thread_time() - c0) * 1e3,
                     }
                 )
-            else:
+            elif end <= slot_end:
+                # only a tick that ended on time feeds the watchdog (an extra tick for a slot
+                # whose stale check already ran is not a miss, but not proof of timeliness either)
                 self.notifier.watchdog(end)
             if end >= self._next_status_notify and (slot_end - end >= min(5e-4, 0.4 * T) or end - self._next_status_notify > 1.0):
                 self._periodic(end)  # once a second, in a tick that left slack (postponed at most 1 s)

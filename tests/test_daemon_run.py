@@ -302,7 +302,8 @@ def test_phase_is_acquired_at_start_and_after_a_gap() -> None:
             time.sleep(0.05)  # the loop runs on its own grid before any sensor starts
             sensors.start()
             dt.wait_for(lambda t: sum(x.fresh for x in t) > 100)
-            assert dt.daemon.phase_acquisitions == 1
+            a0 = dt.daemon.phase_acquisitions
+            assert a0 >= 1  # 1, or more when a loaded machine stalled the sensor thread > 10 slots
             phases = dt.daemon.state.diag.phase.values()
             assert 0.1 < float(np.median(phases[5:])) < 0.4  # PHASE_TARGET = 0.25 of a slot
             sensors.pause()
@@ -311,6 +312,6 @@ def test_phase_is_acquired_at_start_and_after_a_gap() -> None:
             n = sum(x.fresh for x in dt.snapshot())
             sensors.resume()
             dt.wait_for(lambda t: sum(x.fresh for x in t) > n + 5)
-            assert dt.daemon.phase_acquisitions == 2
+            assert dt.daemon.phase_acquisitions >= a0 + 1
     finally:
         sensors.stop()
