@@ -16,6 +16,13 @@ dictionary keyed by the geometry itself (see :func:`consts`).
 The measurement vector of one sample (:class:`Obs`) is ordered L1..L6,
 L7..L9 (passive), then per leg with encoders t1_i, t2_i.  Residuals are
 *measured minus predicted*, weighted by 1/sigma of each sensor.
+
+The per-tick hot path is :func:`gauss_newton_step` (the weighted step at a
+candidate, the same numbers as :func:`linearise`, :func:`normal_equations`
+and :func:`solve_normal` in sequence, without storing the Jacobian), the
+candidate gate :func:`gate_residuals` and :func:`residuals` at the refined
+pose; every loop there runs over flat per-leg constants (``Consts.legc``,
+``lenc``, ``axc``) and the per-pattern encoder list ``Obs.encl``.
 """
 
 from __future__ import annotations

@@ -32,14 +32,19 @@ class Pose:
         object.__setattr__(self, "_R", quat_to_matrix(q))
 
     @classmethod
-    def _deferred(cls, build: Callable[[], tuple[Array, Array, Array]]) -> "Pose":
-        """A pose whose arrays are made by ``build() -> (position, quaternion, R)`` on first use.
+    def _deferred(cls, build: Callable[[], dict[str, Array]], **known: Array) -> "Pose":
+        """A pose with the arrays in `known` set and the others made by ``build()`` on first use.
 
-        For the solver's runner-up candidates: most are never looked at, and
-        three small numpy arrays per pose are a measurable part of a solve.
+        build returns the missing ones of position, quaternion and ``_R``
+        (the rotation matrix) by name.  For the solver: runner-up candidates
+        are rarely looked at, and the chosen pose's rotation matrix is not
+        read in a four_angles tick; small numpy arrays are a measurable part
+        of a solve.
         """
         pose = object.__new__(cls)
-        pose.__dict__["_build"] = build
+        d = pose.__dict__
+        d.update(known)
+        d["_build"] = build
         return pose
 
     def __getattr__(self, name: str) -> Any:
@@ -48,7 +53,7 @@ class Pose:
         if name in ("position", "quaternion", "_R"):
             build = d.get("_build")
             if build is not None:
-                d["position"], d["quaternion"], d["_R"] = build()  # pure: a racing thread sets the same arrays
+                d.update(build())  # pure: a racing thread sets the same arrays
                 d.pop("_build", None)
             if name in d:  # also when another thread has just materialised it
                 return d[name]

@@ -82,23 +82,36 @@ NEWTON_SINGULAR_COND = 1e12
 # --------------------------------------------------------------------------- helpers
 
 
-def _pose_arrays(p: Sequence[float], R: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(position, quaternion, 3x3 rotation) arrays of a pose given as tuples."""
+def _rotation_array(R: Sequence[float]) -> dict[str, np.ndarray]:
+    """The 3x3 rotation array of a pose made by make_pose (built on first use)."""
     # R is orthonormal to round-off (closed forms and Rodrigues updates), so it
     # is stored as is rather than rebuilt from q (same matrix to ~1e-16).
-    return np.array(p, dtype=float), np.array(K.mat_to_quat(R)), np.array(R, dtype=float).reshape(3, 3)
+    return {"_R": np.array(R, dtype=float).reshape(3, 3)}
+
+
+def _pose_arrays(p: Sequence[float], R: Sequence[float]) -> dict[str, np.ndarray]:
+    """position, quaternion and rotation arrays of a pose given as tuples."""
+    return {"position": np.array(p, dtype=float), "quaternion": np.array(K.mat_to_quat(R)), **_rotation_array(R)}
 
 
 def make_pose(p: Sequence[float], R: Sequence[float]) -> Pose:
-    """A Pose from a position tuple and a row-major rotation, without numpy round trips."""
+    """A Pose from a position tuple and a row-major rotation, without numpy round trips.
+
+    position and quaternion are set at once (every consumer reads them); the
+    rotation matrix is built on first use of ``pose.rotation``.
+    """
+    return Pose._deferred(functools.partial(_rotation_array, R), position=np.array(p, dtype=float), quaternion=np.array(K.mat_to_quat(R)))
+
+
+def _eager_pose(p: Sequence[float], R: Sequence[float]) -> Pose:
+    """make_pose(p, R) with the rotation matrix built at once (Newton's pose: it is the next call's prior)."""
     pose = object.__new__(Pose)
-    d = pose.__dict__
-    d["position"], d["quaternion"], d["_R"] = _pose_arrays(p, R)
+    pose.__dict__.update(_pose_arrays(p, R))
     return pose
 
 
 def _deferred_pose(p: Sequence[float], R: Sequence[float]) -> Pose:
-    """make_pose(p, R), its arrays built on first use (runner-up candidates are rarely read)."""
+    """make_pose(p, R) with every array built on first use (runner-up candidates are rarely read)."""
     return Pose._deferred(functools.partial(_pose_arrays, p, R))
 
 
@@ -632,7 +645,7 @@ def newton(
         return Solution(None, status, "lengths_only", condition=cond, iterations=it, message=msg)
     pt = (float(p[0]), float(p[1]), float(p[2]))
     Rt = tuple(float(x) for x in R.reshape(9))
-    pose = make_pose(pt, Rt)
+    pose = _eager_pose(pt, Rt)
     pt, Rt = pose_tuple(pose)
     res = K.residuals(C, o, pt, Rt)
     w = _weights(C, o)

@@ -100,28 +100,29 @@ def test_fig3_twin_is_ambiguous(fig3: Geometry, angle: float) -> None:
         assert np.allclose(m2.angles[leg], m.angles[leg], atol=1e-12)
 
 
-def test_runner_up_candidates_are_full_poses(fig3: Geometry) -> None:
-    """Runner-up candidates build their arrays on first use; they must behave as any Pose does."""
+@pytest.mark.parametrize("which", [0, 1])
+def test_solution_poses_are_full_poses(fig3: Geometry, which: int) -> None:
+    """The chosen pose builds its rotation matrix, runner-ups every array, on first use: both behave as any Pose."""
     import copy
     import pickle
 
     true = fig3_twin_pose(fig3, 0.12)
     m = inverse_kinematics(fig3, true).with_angles(fig3.encoders)
     s = solve(fig3, m, "four_angles")
-    assert s.status is Status.AMBIGUOUS and len(s.candidates) == 2
-    other = s.candidates[1]
-    assert isinstance(other, Pose)
+    assert s.status is Status.AMBIGUOUS and len(s.candidates) == 2 and s.candidates[0] is s.pose
+    cand = s.candidates[which]
+    assert isinstance(cand, Pose)
     # untouched copies (pickle, deepcopy) and the original give the same pose
-    for c in (pickle.loads(pickle.dumps(other)), copy.deepcopy(other), other):
+    for c in (pickle.loads(pickle.dumps(cand)), copy.deepcopy(cand), cand):
         assert np.allclose(c.rotation, Pose(c.position, c.quaternion).rotation, atol=1e-12)
-        assert c.to_dict() == other.to_dict()
-        dp, da = c.distance(true)
-        assert dp > 0.1 or da > 0.1  # the mirror twin, not the true pose
+        assert np.allclose(c.transform(fig3.B), c.position + fig3.B @ c.rotation.T)
+        assert c.to_dict() == cand.to_dict()
+        assert c.distance(true) == cand.distance(true)
     with pytest.raises(AttributeError):
-        other.no_such_attribute  # noqa: B018
-    # the same numbers as a solve that reads the candidate at once
-    again = solve(fig3, m, "four_angles").candidates[1]
-    assert np.array_equal(again.position, other.position) and np.array_equal(again.quaternion, other.quaternion)
+        cand.no_such_attribute  # noqa: B018
+    # the same numbers as a solve whose pose is read at once
+    again = solve(fig3, m, "four_angles").candidates[which]
+    assert np.array_equal(again.rotation, cand.rotation) and np.array_equal(again.quaternion, cand.quaternion)
 
 
 def test_fig3_away_from_family_is_unique(fig3: Geometry) -> None:
