@@ -59,7 +59,10 @@ def decode_frames(codec: Any, frames: Frames) -> Decoded:
     rejects: dict[tuple[int, str], int] = {}
 
     def reject(mask: np.ndarray, reason: str) -> None:
-        idx = np.flatnonzero(mask & alive)
+        reject_at(np.flatnonzero(mask & alive), reason)
+
+    def reject_at(idx: np.ndarray, reason: str) -> None:
+        """Reject frames idx (positions in `frames`, all still alive)."""
         if len(idx):
             ids, counts = np.unique(frames.id[idx], return_counts=True)
             for i, c in zip(ids.tolist(), counts.tolist()):
@@ -79,10 +82,10 @@ def decode_frames(codec: Any, frames: Frames) -> Decoded:
         if not len(sel):
             continue
         fmt_bad = frames.fd[sel] != lay.is_fd
-        reject(_mask(n, sel[fmt_bad]), "frame_format")
+        reject_at(sel[fmt_bad], "frame_format")
         sel = sel[~fmt_bad]
         dlc_bad = frames.dlc[sel] != lay.length
-        reject(_mask(n, sel[dlc_bad]), "dlc")
+        reject_at(sel[dlc_bad], "dlc")
         sel = sel[~dlc_bad]
         if not len(sel):
             continue
@@ -91,7 +94,7 @@ def decode_frames(codec: Any, frames: Frames) -> Decoded:
         for k in range(1, lay.length):
             crc = table[crc ^ data[:, k]]
         crc_bad = (crc ^ 0xFF) != data[:, 0]
-        reject(_mask(n, sel[crc_bad]), "crc")
+        reject_at(sel[crc_bad], "crc")
         sel = sel[~crc_bad]
         data = data[~crc_bad]
         if not len(sel):
@@ -101,7 +104,7 @@ def decode_frames(codec: Any, frames: Frames) -> Decoded:
         counter = _field(words, c.shift, c.length).astype(np.int64)
         repeat = np.zeros(len(sel), bool)
         repeat[1:] = counter[1:] == counter[:-1]
-        reject(_mask(n, sel[repeat]), "counter_repeat")
+        reject_at(sel[repeat], "counter_repeat")
         keep = ~repeat
         sel, words, counter = sel[keep], [w[keep] for w in words], counter[keep]
         range_bad = np.zeros(len(sel), bool)
@@ -115,7 +118,7 @@ def decode_frames(codec: Any, frames: Frames) -> Decoded:
             v = raw / f.div + f.offset
             v[sna] = np.nan
             vals[f.name] = v
-        reject(_mask(n, sel[range_bad]), "range")
+        reject_at(sel[range_bad], "range")
         if range_bad.any():
             ok = ~range_bad
             sel, counter, vals = sel[ok], counter[ok], {k: v[ok] for k, v in vals.items()}
@@ -135,12 +138,6 @@ def decode_frames(codec: Any, frames: Frames) -> Decoded:
     if everything:
         return Decoded(idx, sample, frames.t_ns, frames.id, values, rejects)
     return Decoded(idx, sample, frames.t_ns[idx], frames.id[idx], values, rejects)
-
-
-def _mask(n: int, idx: np.ndarray) -> np.ndarray:
-    m = np.zeros(n, bool)
-    m[idx] = True
-    return m
 
 
 def _little_words(data: np.ndarray) -> list[np.ndarray]:

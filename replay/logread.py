@@ -391,6 +391,18 @@ class Log:
         return out
 
 
+def u64_at(buf: Any, pos: np.ndarray) -> np.ndarray:
+    """The little-endian uint64 at each byte position `pos` of `buf` (positions need no alignment).
+
+    A read-only uint64 view of the buffer with a stride of one byte: element i
+    is bytes i..i+7, so one gather reads every field (no (n, 8) byte gather)."""
+    n = len(buf) - 7
+    if n <= 0:
+        return np.zeros(len(pos), np.uint64)
+    view = np.ndarray((n,), dtype="<u8", buffer=buf, offset=0, strides=(1,))
+    return view[pos]
+
+
 def _shipped_dbc(raw: bytes) -> Path | None:
     """The shipped DBC file whose bytes are `raw`, if any."""
     from hexapose.dbc import path as dbc_path

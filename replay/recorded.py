@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from . import format as fmt
+from .logread import u64_at
 
 _RECORD_RE = re.compile(
     rb'\{"timestamp":\{"sec":\d++,"nsec":\d++\},"tick":-?\d++,"sample":(-?\d++|null),'
@@ -135,8 +136,7 @@ def recorded_solves(log: Any) -> RecordedSolves:
                 continue
             data = log.scan.chunk_data(c)
             offs = idx[:, 1].astype(np.int64)
-            raw = np.frombuffer(data, np.uint8)
-            lens = raw[offs[:, None] + 1 + np.arange(8)[None, :]].copy().view("<u8").ravel().astype(np.int64)
+            lens = u64_at(data, offs + 1).astype(np.int64)  # each message's record length
             starts = (offs + _MSG_BODY).tolist()
             ends = (offs + 9 + lens).tolist()
             times = idx[:, 0].astype(np.int64).tolist()

@@ -18,6 +18,7 @@ import io
 import mmap
 import os
 import struct
+import threading
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -140,7 +141,8 @@ class Scan:
         key = chunk.start
         data = self._cache.get(key)
         if data is None:
-            data = _decompress(chunk.compression, self._buf[chunk.data_start : chunk.data_start + chunk.data_len], chunk.uncompressed_size)
+            # a view of the mapped file, not a copy of the compressed bytes
+            data = _decompress(chunk.compression, memoryview(self._buf)[chunk.data_start : chunk.data_start + chunk.data_len], chunk.uncompressed_size)
             if self._cached + len(data) <= CACHE_BYTES:
                 self._cache[key] = data
                 self._cached += len(data)
@@ -160,13 +162,24 @@ class Scan:
         self.close()
 
 
+_ZSTD = threading.local()
+
+
+def _zstd_decompressor() -> Any:
+    """This thread's zstd decompressor (one context reused for every chunk; a context is not thread-safe)."""
+    d = getattr(_ZSTD, "d", None)
+    if d is None:
+        d = _ZSTD.d = _zstd.ZstdDecompressor()
+    return d
+
+
 def _decompress(compression: str, data: Any, size: int) -> bytes:
     if compression == "":
         return bytes(data)
     if compression == "zstd":
         if _zstd is None:
             raise LogError("zstd-compressed chunk but the zstandard package is missing")
-        return _zstd.ZstdDecompressor().decompress(data, max_output_size=size)
+        return _zstd_decompressor().decompress(data, max_output_size=size)
     if compression == "lz4":
         if _lz4 is None:
             raise LogError("lz4-compressed chunk but the lz4 package is missing")
