@@ -1264,10 +1264,12 @@ def _quat_f(X: Array) -> Array:
     return _quat_cols(*X[3:]).T
 
 
-def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T2: Array, refine: bool, max_iter: int, tol: float) -> dict[str, Any]:
+def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T2: Array, refine: bool, max_iter: int, tol: float, defer: bool = False) -> dict[str, Any]:
     """four_angles on M rows (every row live: ranges and U-joint checked); see the section comment.
 
     Returns the per-row results and `irregular` (M,) bool: rows to solve again with the general path.
+    defer (refine): stop after the first Gauss-Newton step and return the rows that want more as
+    `pending` with their state (acc, rad, rho_min, meas), for :func:`_fast_more`.
     """
     M = L.shape[0]
     fc = _fast_consts(C, i, j)
@@ -1429,44 +1431,16 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
         b_dx[:, two[f2]] = l2["dx"][:, f2]
         b_chi2[two[f2]] = l2["chi2"][f2]
     del l1, l2, X2
+    pending = np.zeros(0, dtype=np.intp)
     if refine:
-        X = Xbest
-        del Xbest
         its = np.zeros(M, dtype=np.int64)
         acc = np.zeros(M)
         rho_min = np.maximum(1e-3, np.minimum(np.minimum(np.minimum(Lc[0], Lc[1]), np.minimum(Lc[2], Lc[3])), np.minimum(Lc[4], Lc[5])))
-        e2 = C.ell * C.ell
-        a = None  # active rows: None = all
-        dx = b_dx
-        for it in range(max_iter):
-            Xn = _rotate_left_f(dx, X if a is None else X[:, a])
-            if a is None:
-                del X  # the old block: memory for the next allocation
-            s = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2] + e2 * (dx[3] * dx[3] + dx[4] * dx[4] + dx[5] * dx[5])
-            np.sqrt(s, out=s)
-            if a is None:
-                its += 1
-                acc += s
-                X = Xn
-                irregular |= ~np.isfinite(s) | (acc > rad)
-                stop = (s < tol) | (s * s / rho_min < tol)
-                cont = np.nonzero(~stop)[0]
-            else:
-                its[a] += 1
-                acc[a] += s
-                X[:, a] = Xn
-                irregular[a] |= ~np.isfinite(s) | (acc[a] > rad[a])
-                stop = (s < tol) | (s * s / rho_min[a] < tol)
-                cont = a[~stop]
-            if cont.size == 0 or it == max_iter - 1:
-                break
-            nl = _lin_s(C, fc, meas[:, cont], X[:, cont])
-            # a singular system mid-way keeps the current pose (as the single form)
-            okc = nl["ok"]
-            a = cont[okc]
-            dx = nl["dx"][:, okc]
-            if a.size == 0:
-                break
+        # one step here; the few rows that want more (~8 % on noisy data) are continued by the
+        # caller over all chunks at once (_fast_more), not in a small pass per chunk
+        defer = defer and max_iter > 1
+        X, cont = _gn_loop(C, fc, meas, Xbest, None, b_dx, its, acc, rad, rho_min, 1 if defer else max_iter, tol, irregular)
+        del Xbest
         res = _lin_s(C, fc, meas, X, full=False)["res"]
         chi2 = np.einsum("nm,nm->m", res, res)
         kept = np.ones(M, dtype=bool)
@@ -1476,10 +1450,69 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
         kept = np.zeros(M, dtype=bool)
         chi2 = b_chi2
     irregular |= chi2 > T  # inconsistent: the general path's w-test names the worst sensor
-    return {
+    out = {
         "X": X, "Xalt": Xalt, "status": np.where(ambiguous, AMBIGUOUS, UNIQUE).astype(np.int8), "cost": chi2 / dof,
-        "iterations": its, "refined": kept, "condition": cond, "irregular": irregular,
+        "iterations": its, "refined": kept, "condition": cond, "irregular": irregular, "pending": pending,
     }  # fmt: skip
+    if refine and defer and cont.size:
+        pending = cont[~irregular[cont]]
+        out.update(pending=pending, acc=acc[pending], rad=rad[pending], rho_min=rho_min[pending], meas=meas[:, pending])
+    return out
+
+
+def _gn_loop(C: K.Consts, fc: _FastConsts, meas: Array, X: Array, a: np.ndarray | None, dx: Array, its: np.ndarray, acc: Array, rad: Array, rho_min: Array, n_iter: int, tol: float, irregular: np.ndarray) -> tuple[Array, np.ndarray]:
+    """Up to n_iter Gauss-Newton steps of solving._refine on pose block X (12, M); its, acc, irregular updated in place.
+
+    a: the active rows (None = all), dx (6, len(a)) their first step.  A
+    row leaving its branch (accumulated move above rad, the lower bound of
+    the branch radius) or with a non-finite step is flagged irregular.
+    Returns the new X and the rows that want another step after the last one.
+    """
+    e2 = C.ell * C.ell
+    cont = np.zeros(0, dtype=np.intp)
+    for it in range(n_iter):
+        Xn = _rotate_left_f(dx, X if a is None else X[:, a])
+        s = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2] + e2 * (dx[3] * dx[3] + dx[4] * dx[4] + dx[5] * dx[5])
+        np.sqrt(s, out=s)
+        if a is None:
+            del X  # the old block: memory for the next allocation
+            its += 1
+            acc += s
+            X = Xn
+            irregular |= ~np.isfinite(s) | (acc > rad)
+            stop = (s < tol) | (s * s / rho_min < tol)
+            cont = np.nonzero(~stop)[0]
+        else:
+            its[a] += 1
+            acc[a] += s
+            X[:, a] = Xn
+            irregular[a] |= ~np.isfinite(s) | (acc[a] > rad[a])
+            stop = (s < tol) | (s * s / rho_min[a] < tol)
+            cont = a[~stop]
+        if cont.size == 0 or it == n_iter - 1:
+            break
+        nl = _lin_s(C, fc, meas[:, cont], X[:, cont])
+        # a singular system mid-way keeps the current pose (as the single form)
+        okc = nl["ok"]
+        a = cont[okc]
+        dx = nl["dx"][:, okc]
+        if a.size == 0:
+            return X, a
+    return X, cont
+
+
+def _fast_more(C: K.Consts, fc: _FastConsts, meas: Array, X: Array, its: np.ndarray, acc: Array, rad: Array, rho_min: Array, n_iter: int, tol: float) -> tuple[Array, Array, np.ndarray]:
+    """The refinement steps after the first of the rows _fast_four left pending: (X, chi2, irregular); its updated in place."""
+    irregular = np.zeros(X.shape[1], dtype=bool)
+    nl = _lin_s(C, fc, meas, X)
+    ok = nl["ok"]
+    a = np.nonzero(ok)[0]
+    if a.size:
+        X, _ = _gn_loop(C, fc, meas, X, a, nl["dx"][:, ok], its, acc, rad, rho_min, n_iter, tol, irregular)
+    res = _lin_s(C, fc, meas, X, full=False)["res"]
+    chi2 = np.einsum("nm,nm->m", res, res)
+    irregular |= chi2 > K.chi2_threshold(4)
+    return X, chi2, irregular
 
 
 # --------------------------------------------------------------------------- Newton (vectorised)
@@ -1550,7 +1583,7 @@ def solve_batch(
     max_iterations: int = S.DEFAULT_MAX_ITERATIONS,
     tol: float = S.DEFAULT_TOL,
     residuals: bool = False,
-    threads: int | None = 1,
+    threads: int | None = None,
 ) -> BatchSolution:
     """Solve N measurements; same results as N calls of :func:`hexapose.solvers.solve`.
 
@@ -1561,13 +1594,15 @@ def solve_batch(
     home pose.  residuals=True adds ``residual_names``/``residuals`` (N, n)
     attributes per sensor pattern (only when every row has the same pattern).
 
-    threads: worker threads over the CHUNK-row chunks (None = os.cpu_count();
-    default 1 = none).  numpy releases the GIL inside its elementwise loops,
-    but most of this pipeline's operations are too short for a second thread
-    to win against the GIL hand-over (measured: 2 threads slower on 2 cores),
-    hence the default.  The results are identical whatever the thread count
-    (each row's result depends on its own data only; a chunk writes only its
-    own rows).
+    threads: worker threads over the chunks (None = os.cpu_count(); 1 = all
+    in the calling thread).  numpy releases the GIL inside its elementwise
+    loops, so a second thread computes while the first runs Python; with
+    threads the four_angles fast path takes FAST_CHUNK_THREADS-row chunks,
+    long enough per numpy call that the GIL hand-over does not eat the gain
+    (at 8192 rows 2 threads gain nothing).  On a loaded machine (no idle
+    core) threads=1 can be faster.  The results are identical whatever the
+    thread count and chunk size (each row's result depends on its own data
+    only; a chunk writes only its own rows).
 
     Invalid rows (a non-positive or non-finite length) raise MeasurementError
     naming the row, as Measurement would.
@@ -1624,16 +1659,24 @@ def solve_batch(
         out.residual_names = lay0.names  # type: ignore[attr-defined]
     args = (C, geometry, L, T1, T2, P, h1, h2, npg, method, legs, refine, max_iterations, tol, prior, res_arr, out)
     nt = _threads(threads, len(chunks))
-    if nt > 1:
-        # numpy releases the GIL inside its ufunc loops: chunks solve in parallel.  Each chunk
-        # writes only its own rows of `out`, and a row's result depends on its own data only,
-        # so the results are the same whatever the thread count.
-        with ThreadPoolExecutor(max_workers=nt) as ex:
-            for _ in ex.map(lambda idx: _solve_chunk(idx, *args), chunks):
-                pass
-    else:
-        for idx in chunks:
-            _solve_chunk(idx, *args)
+    # numpy releases the GIL inside its ufunc loops: chunks solve in parallel.  Each chunk
+    # writes only its own rows of `out`, and a row's result depends on its own data only,
+    # so the results are the same whatever the thread count.
+    ex = ThreadPoolExecutor(max_workers=nt) if nt > 1 else None
+    try:
+        run = ex.map if ex is not None else map
+        pending = [p for p in run(lambda idx: _solve_chunk(idx, *args), chunks) if p is not None]
+        if pending:
+            # the fast path's rows that want more than one refinement step, over all chunks at once
+            pieces = _merge_pending(pending, FAST_CHUNK_THREADS if nt > 1 else FAST_CHUNK)
+            # rows that left the common case on a later step: the general path solves them again
+            # (per piece: one leg pair, so one sensor pattern)
+            for r in run(lambda pc: _finish_pending(pc, C, max_iterations, tol, out), pieces):
+                if r.size:
+                    _solve_chunk(np.sort(r), *args, fast=False)
+    finally:
+        if ex is not None:
+            ex.shutdown()
     if res_arr is not None:
         out.residuals = res_arr  # type: ignore[attr-defined]
     return out
@@ -1667,9 +1710,14 @@ def _put(dst: Array, rows: np.ndarray, val: Array) -> None:
 def _solve_chunk(
     idx: np.ndarray, C: K.Consts, geometry: Geometry, L: Array, T1: Array, T2: Array, P: Array, h1: np.ndarray, h2: np.ndarray, npg: int,
     method: str, legs: Sequence[int] | None, refine: bool, max_iterations: int, tol: float, prior: Pose | tuple[Array, Array] | None,
-    res_arr: Array | None, out: BatchSolution,
-) -> None:
-    """Solve the rows idx (one sensor pattern, at most CHUNK rows) into their rows of `out`."""
+    res_arr: Array | None, out: BatchSolution, fast: bool = True,
+) -> dict[str, Any] | None:
+    """Solve the rows idx (one sensor pattern) into their rows of `out`.
+
+    Returns the fast path's pending refinement (rows wanting more than one
+    step, with their state) for the caller to finish over all chunks, or None.
+    fast=False: the general path only.
+    """
     has_t1 = h1[idx[0]].tolist()
     has_t2 = h2[idx[0]].tolist()
     lay = _Layout(C, has_t1, has_t2, P.shape[1])
@@ -1696,10 +1744,19 @@ def _solve_chunk(
             cond[sing] = np.inf
     _ranges_b(C, Lg, T1g, T2g, Pg, has_t1, has_t2, fail, msg)
     live = np.nonzero(fail == OK)[0]
-    if meth == "four_angles" and live.size and res_arr is None and _fast_ok(C, lay, legs0[0], legs0[1]):  # type: ignore[index]
+    pending = None
+    if fast and meth == "four_angles" and live.size and res_arr is None and _fast_ok(C, lay, legs0[0], legs0[1]):  # type: ignore[index]
         with np.errstate(all="ignore"):
-            f = _fast_four(C, lay, legs0[0], legs0[1], _rows(Lg, live), _rows(T1g, live), _rows(T2g, live), refine, max_iterations, tol)  # type: ignore[index]
+            f = _fast_four(C, lay, legs0[0], legs0[1], _rows(Lg, live), _rows(T1g, live), _rows(T2g, live), refine, max_iterations, tol, defer=True)  # type: ignore[index]
+        pend = f["pending"]
         irr = f["irregular"]
+        if pend.size:
+            keep = ~irr[pend]  # (an irregular row is never pending; kept defensive: the general path owns it)
+            pend = pend[keep]
+            pending = {
+                "rows": idx[live[pend]], "X": f["X"][:, pend], "its": f["iterations"][pend], "acc": f["acc"][keep], "rad": f["rad"][keep],
+                "rho_min": f["rho_min"][keep], "meas": f["meas"][:, keep], "legs": (legs0[0], legs0[1]),  # type: ignore[index]
+            }  # fmt: skip
         if np.any(irr):
             reg = np.nonzero(~irr)[0]
             X, Xalt = f["X"][:, reg], f["Xalt"][:, reg]
@@ -1762,6 +1819,34 @@ def _solve_chunk(
     out.status[idx[failed]] = fail[failed]
     for r in failed:
         out.messages[int(idx[r])] = str(msg[r])
+    return pending
+
+
+def _finish_pending(pend: dict[str, Any], C: K.Consts, max_iterations: int, tol: float, out: BatchSolution) -> np.ndarray:
+    """Finish the refinement of pending fast-path rows (one piece of _merge_pending); returns the rows turned irregular."""
+    with np.errstate(all="ignore"):
+        X, chi2, irr = _fast_more(C, _fast_consts(C, *pend["legs"]), pend["meas"], pend["X"], pend["its"], pend["acc"], pend["rad"], pend["rho_min"], max_iterations - 1, tol)
+    rows = pend["rows"]
+    ok = ~irr
+    r = rows[ok]
+    out.position[r] = X[:3, ok].T
+    out.quaternion[r] = _quat_f(X[:, ok])
+    out.iterations[r] = pend["its"][ok]
+    out.cost[r] = chi2[ok] / 4  # dof of four_angles: 10 measurements - 6
+    return rows[irr]
+
+
+def _merge_pending(items: list[dict[str, Any]], size: int) -> list[dict[str, Any]]:
+    """Pending records of the same leg pair concatenated, then cut into pieces of at most `size` rows."""
+    out = []
+    for legs in sorted({it["legs"] for it in items}):
+        group = [it for it in items if it["legs"] == legs]
+        cat = {k: (np.concatenate([it[k] for it in group], axis=-1) if k != "legs" else legs) for k in group[0]}
+        n = cat["rows"].size
+        for c in range(0, n, size):
+            out.append({k: (v[..., c : c + size] if k != "legs" else v) for k, v in cat.items()})
+    return out
+
 
 def _colreduce(op: Any, A: Array, k: int) -> Array:
     """op.reduce over the first k columns of A (M, n) as k - 1 whole-column ops (a row-wise reduce of short rows is slow)."""

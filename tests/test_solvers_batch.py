@@ -147,3 +147,34 @@ def test_batch_threads_give_identical_results(method: str) -> None:
         for f in ("position", "quaternion", "alt_position", "alt_quaternion", "cost", "condition", "status", "iterations", "refined", "n_candidates", "worst"):
             assert np.array_equal(getattr(a, f), getattr(b, f), equal_nan=f not in ("status", "iterations", "refined", "n_candidates", "worst")), f
         assert a.messages == b.messages
+
+
+def test_batch_fast_path_fallbacks_match_the_general_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Rows the four_angles fast path hands back (at the closed form, or on a later refinement step) get the general path's result."""
+    from hexapose.solvers import batch as B
+
+    g = Geometry.example("general-6-6")
+    pos, q = workspace_poses(g, 3000, seed=12)
+    rd = apply_noise_batch(inverse_kinematics_batch(g, pos, q), NoiseModel.from_geometry(g), np.random.default_rng(6))
+    L, t1, t2, P = readings(g, "four_angles", rd)
+    ref = solve_batch(g, L, t1, t2, method="four_angles", threads=1)
+    assert np.sum(ref.iterations >= 2) > 50  # some rows take the deferred second step
+    real_more, real_four = B._fast_more, B._fast_four
+
+    def more_all_irregular(*a, **k):  # type: ignore[no-untyped-def]
+        X, chi2, irr = real_more(*a, **k)
+        return X, chi2, np.ones_like(irr)
+
+    def four_half_irregular(*a, **k):  # type: ignore[no-untyped-def]
+        f = real_four(*a, **k)
+        f["irregular"][::2] = True
+        return f
+
+    for name, fn in (("_fast_more", more_all_irregular), ("_fast_four", four_half_irregular)):
+        with monkeypatch.context() as mp:
+            mp.setattr(B, name, fn)
+            b = solve_batch(g, L, t1, t2, method="four_angles", threads=1)
+        for f in ("position", "quaternion", "alt_position", "alt_quaternion", "cost"):
+            assert np.allclose(getattr(b, f), getattr(ref, f), rtol=1e-9, atol=1e-12), (name, f)
+        for f in ("status", "iterations", "refined", "n_candidates", "worst"):
+            assert np.array_equal(getattr(b, f), getattr(ref, f)), (name, f)
