@@ -1650,7 +1650,13 @@ def solve_batch(
         if _fast_group(C, geometry, L, T1, T2, P, h1, h2, npg, method, legs, members[0], residuals):
             # with threads, longer chunks: each numpy call then runs long enough without the GIL
             # for the other thread to work meanwhile (at 8192 rows 2 threads gain nothing)
-            size = FAST_CHUNK_THREADS if _threads(threads, 2) > 1 and members.size > FAST_CHUNK else FAST_CHUNK
+            nt = _threads(threads, 1 << 30)
+            if nt > 1 and members.size > FAST_CHUNK:
+                # equal chunks, a multiple of nt of them: no thread left alone with a last short chunk
+                n_ch = nt * -(-members.size // (nt * FAST_CHUNK_THREADS))
+                size = -(-members.size // n_ch)
+            else:
+                size = FAST_CHUNK
         chunks.extend(members[c : c + size] for c in range(0, members.size, size))
     res_arr = None
     if residuals and keys.shape[0] == 1 and N:
