@@ -10,6 +10,11 @@ each group is solved in one vectorised pass.  Results agree with N single
 calls to round-off (pose to ~1e-12, same status codes; an iteration count can
 differ by one where a step lands exactly at the stopping tolerance).
 
+four_angles with exactly the encoders of its two legs (the throughput case
+of issue #2) goes through a dedicated fast path (see the section "four_angles
+fast path"); chunks are solved on a thread pool (``threads``), with results
+independent of the thread count.
+
 Outputs are plain arrays (:class:`BatchSolution`); status and method are the
 integer codes of PLAN/README (unique=0, ambiguous=1, degenerate=2,
 inconsistent=3, no_solution=4; six_angles=1 ... lengths_only=5).
@@ -1023,7 +1028,18 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
 #   vectorised, its sin/cos are not: ~5x slower per element);
 # - the two rotation roots phi = base +- acos(ratio) from the angle-sum
 #   identities (no atan2 / acos / sin / cos at all);
-# - the sensor weights folded into the Jacobian rows as they are formed.
+# - the sensor weights folded into the Jacobian rows as they are formed;
+# - the root-pair quality of each other leg as (A^2 - c^2) / rho^2 (the same
+#   number as (1 - ratio^2) A^2 / rho^2 without a sqrt per leg).
+# The six legs (and the four other legs of the gate, both candidates) are
+# stacked on a leading axis, so one numpy call covers 6K elements: fewer,
+# longer calls (less interpreter time per row, and long enough for a second
+# thread to compute while one holds the GIL).  Large temporaries are freed
+# (`del`) as soon as they are used: the allocator then hands the same,
+# cache-warm memory to the next one (measured: ~15 % faster per row).
+# Refinement: one Gauss-Newton step per chunk; the rows that want more
+# (~8 % on noisy data) are collected over all chunks and continued together
+# (_fast_more), instead of one small, overhead-bound pass per chunk.
 
 _POSE = 12
 """Rows of a component-major pose block X (12, M): px, py, pz, then R row-major."""
