@@ -142,8 +142,7 @@ class _Compact:
 
     Only the ~50 bytes replay reads of each ~200-byte message are gathered,
     into rows whose 8-byte groups are aligned: the last 8 digits of sec, nsec
-    and id and the message's record-length field are read as uint64 words,
-    the hex payload as uint16 pairs.  cols: byte offsets from the start of the
+    and id are read as uint64 words, the hex payload as uint16 pairs.  cols: byte offsets from the start of the
     MCAP Message record; the other attributes: column of each field in a row.
     """
 
@@ -155,7 +154,6 @@ class _Compact:
             col, w = c[k]
             assert 8 <= w <= 18, (k, w)
             cols += range(b + col + w - 8, b + col + w)
-        cols += range(1, 9)  # the record length (little-endian u64 after the opcode)
         self.hi: dict[str, tuple[int, int]] = {}
         for k in ("sec", "nsec", "id"):
             col, w = c[k]
@@ -173,11 +171,10 @@ class _Compact:
         self.span = int(self.cols.max()) + 1
         self.max_data = max_data
 
-    def parse(self, a: np.ndarray) -> tuple[np.ndarray, Frames]:
-        """(record length of each row, the frames) of (N, len(cols)) gathered rows."""
+    def parse(self, a: np.ndarray) -> Frames:
+        """The frames of (N, len(cols)) gathered rows."""
         a = np.ascontiguousarray(a)
-        words = a[:, :32].view("<u8")  # (N, 4): sec, nsec, id low digits; record length
-        lo = _swar8(words[:, :3])
+        lo = _swar8(a[:, :24].view("<u8"))  # (N, 3): the low 8 digits of sec, nsec and id
         sec, nsec, fid = (_digits_small(a, *self.hi[k]) * 100_000_000 + lo[:, j] for j, k in enumerate(("sec", "nsec", "id")))
         dlc = _digits_small(a, *self.dlc)
         flags = [a[:, self.flags + j] == ord("t") for j in range(len(_FLAGS))]
@@ -185,7 +182,7 @@ class _Compact:
         data = _HEX2[a[:, self.data : self.data + 2 * md].view("<u2")]
         if (dlc < md).any():  # past the DLC the record holds padding, not hex: zero
             data[np.arange(md)[None, :] >= np.minimum(dlc, md)[:, None]] = 0
-        return words[:, 3].astype(np.int64), Frames(sec * 1_000_000_000 + nsec, fid, *flags, dlc, data)
+        return Frames(sec * 1_000_000_000 + nsec, fid, *flags, dlc, data)
 
 
 def _swar8(x: np.ndarray) -> np.ndarray:
@@ -220,6 +217,77 @@ def parse_frames_json(records: list[tuple[int, bytes]], width: int = 64) -> Fram
         except (ValueError, KeyError, TypeError) as exc:
             raise LogError(f"malformed CAN frame record at {t} ns: {exc}") from exc
     return out
+
+
+class FrameReader:
+    """The frames of one CanFrame topic, read chunk by chunk: ``take`` each chunk of
+    ``chunks`` (in that order), then ``result()``.
+
+    Fixed-layout records: the bytes of the fields are gathered out of each
+    chunk at the offsets the message index gives (:class:`_Compact`: a copy,
+    so the chunk's buffer may be reused after ``take``) and all are parsed
+    together in ``result``.  A record of another length (an oversized payload,
+    another writer) or one cut by the end of its chunk goes through
+    ``json.loads`` at once.
+    """
+
+    def __init__(self, log: "Log", topic: str):
+        self.cid = log.channel_id(topic)
+        self.chunks: list[ChunkInfo] = [c for c in log.scan.chunks if c.index.get(self.cid) is not None] if self.cid is not None else []
+        ch = log.scan.channels.get(self.cid) if self.cid is not None else None
+        meta = ch.metadata if ch is not None else {}
+        fixed = meta.get(fmt.LAYOUT_KEY) == fmt.LAYOUT
+        self.rsize = int(meta.get("record_size", "0") or 0)
+        self.max_data = (self.rsize - fmt.FRAME_DATA_COL - 2) // 2 if fixed else 64
+        self.lay = _Compact(self.max_data) if fixed and self.max_data >= 0 else None
+        self._gathered: list[np.ndarray] = []
+        self._seq: list[np.ndarray] = []  # place in the file (message order) of the gathered rows, for ties in time
+        self._json: list[tuple[Frames, np.ndarray]] = []
+        self._base = 0
+
+    def take(self, c: ChunkInfo, data: Any) -> None:
+        """Read this chunk's frames out of its uncompressed records `data` (bytes-like)."""
+        idx = c.index[self.cid]
+        n = len(idx)
+        slow = np.arange(n)
+        lay = self.lay
+        if lay is not None:
+            raw = np.frombuffer(data, np.uint8)
+            offs = idx[:, 1].astype(np.int64)
+            ok = offs + lay.span <= len(raw)
+            ok[ok] = u64_at(data, offs[ok] + 1) == self.rsize + _MSG_BODY - 9  # the fixed record length
+            pick = slow if ok.all() else np.flatnonzero(ok)
+            if len(pick):
+                self._gathered.append(np.lib.stride_tricks.sliding_window_view(raw, lay.span)[offs[pick]][:, lay.cols])
+                self._seq.append(pick + self._base)
+            slow = np.flatnonzero(~ok)
+        if len(slow):
+            recs = []
+            for i in slow.tolist():
+                t, off = int(idx[i, 0]), int(idx[i, 1])
+                length = int.from_bytes(bytes(data[off + 1 : off + 9]), "little")
+                recs.append((t, bytes(data[off + _MSG_BODY : off + 9 + length])))
+            self._json.append((parse_frames_json(recs, max(8, self.max_data)), slow + self._base))
+        self._base += n
+
+    def result(self) -> Frames:
+        """All frames taken, in time order (equal times in file order)."""
+        parts: list[Frames] = []
+        seqs: list[np.ndarray] = []
+        if self._gathered:
+            assert self.lay is not None
+            g = self._gathered
+            parts.append(self.lay.parse(np.concatenate(g) if len(g) > 1 else g[0]))
+            seqs.append(np.concatenate(self._seq))
+        for f, seq in self._json:
+            parts.append(f)
+            seqs.append(seq)
+        if not parts:
+            return Frames.empty()
+        if len(parts) == 1:
+            return Frames.concat(parts)  # sorted already unless the file is not in time order
+        f = Frames.concat(parts, sort=False)
+        return f.take(np.lexsort((np.concatenate(seqs), f.t_ns)))
 
 
 class Log:
@@ -299,77 +367,13 @@ class Log:
         return self.scan.topic_channel(topic)
 
     def frames(self, topic: str = fmt.TOPIC_RX, progress: Callable[[int, int], None] | None = None) -> Frames:
-        """Every frame of a CanFrame topic, sorted by time.
-
-        Fixed-layout records: the bytes of the fields (and the message's
-        record length) are gathered out of each chunk at the offsets the
-        message index gives (:class:`_Compact`), and all are parsed together
-        at the end.  A record of another length (an oversized payload, another
-        writer) or one cut by the end of its chunk goes through ``json.loads``."""
-        cid = self.channel_id(topic)
-        if cid is None:
-            return Frames.empty()
-        ch = self.scan.channels[cid]
-        fixed = ch.metadata.get(fmt.LAYOUT_KEY) == fmt.LAYOUT
-        rsize = int(ch.metadata.get("record_size", "0") or 0)
-        max_data = (rsize - fmt.FRAME_DATA_COL - 2) // 2 if fixed else 64
-        lay = _Compact(max_data) if fixed and max_data >= 0 else None
-        gathered: list[np.ndarray] = []
-        where: list[tuple[ChunkInfo, np.ndarray]] = []  # chunk and message numbers of each gathered block
-        slow: list[tuple[ChunkInfo, np.ndarray]] = []  # messages for json.loads
-        chunks = [c for c in self.scan.chunks if cid in c.index]
-        for k, c in enumerate(chunks):
-            n = len(c.index[cid])
-            if lay is None:
-                slow.append((c, np.arange(n)))
-            else:
-                data = np.frombuffer(self.scan.chunk_data(c), np.uint8)
-                offs = c.index[cid][:, 1].astype(np.int64)
-                fits = offs + lay.span <= len(data)
-                pick = np.arange(n) if fits.all() else np.flatnonzero(fits)
-                gathered.append(np.lib.stride_tricks.sliding_window_view(data, lay.span)[offs[pick]][:, lay.cols])
-                where.append((c, pick))
-                if len(pick) < n:
-                    slow.append((c, np.flatnonzero(~fits)))
+        """Every frame of a CanFrame topic, sorted by time (see :class:`FrameReader`)."""
+        reader = FrameReader(self, topic)
+        for k, c in enumerate(reader.chunks):
+            reader.take(c, self.scan.chunk_data(c))
             if progress is not None:
-                progress(k + 1, len(chunks))
-        parts: list[Frames] = []
-        seqs: list[np.ndarray] = []  # place of each part's frames in the file (message order), for ties in time
-        base = {id(c): b for c, b in zip(chunks, np.cumsum([0] + [len(c.index[cid]) for c in chunks]).tolist())}
-        if gathered:
-            assert lay is not None
-            lens, f = lay.parse(np.concatenate(gathered) if len(gathered) > 1 else gathered[0])
-            seq = np.concatenate([pick + base[id(c)] for c, pick in where])
-            good = lens == rsize + _MSG_BODY - 9
-            if not good.all():  # records of another length: json.loads below
-                start = 0
-                for c, pick in where:
-                    bad = ~good[start : start + len(pick)]
-                    if bad.any():
-                        slow.append((c, pick[bad]))
-                    start += len(pick)
-                keep = np.flatnonzero(good)
-                f, seq = f.take(keep), seq[keep]
-            parts.append(f)
-            seqs.append(seq)
-        for c, msgs in slow:
-            parts.append(self._json_frames(c, cid, msgs, max(8, max_data)))
-            seqs.append(msgs + base[id(c)])
-        if len(parts) == 1:
-            return Frames.concat(parts)  # sorted already unless the file is not in time order
-        f = Frames.concat(parts, sort=False)
-        return f.take(np.lexsort((np.concatenate(seqs), f.t_ns)))
-
-    def _json_frames(self, c: ChunkInfo, cid: int, msgs: np.ndarray, width: int) -> Frames:
-        """Messages `msgs` (numbers in the chunk's index) of channel `cid`, parsed with json.loads."""
-        data = self.scan.chunk_data(c)
-        idx = c.index[cid]
-        recs = []
-        for i in msgs.tolist():
-            t, off = int(idx[i, 0]), int(idx[i, 1])
-            length = int.from_bytes(data[off + 1 : off + 9], "little")
-            recs.append((t, data[off + _MSG_BODY : off + 9 + length]))
-        return parse_frames_json(recs, width)
+                progress(k + 1, len(reader.chunks))
+        return reader.result()
 
     def json_messages(self, topic: str) -> list[tuple[int, dict[str, Any]]]:
         """(log_time ns, record) of a JSON topic, sorted by time."""

@@ -123,40 +123,59 @@ def _parse_poses(texts: list[bytes], width: int) -> np.ndarray:
 
 def recorded_solves(log: Any) -> RecordedSolves:
     """Every fresh solve of the log's /hexapose/solution topic (see the module docstring)."""
-    cid = log.channel_id(fmt.TOPIC_SOLUTION)
-    m_times: list[int] = []  # records cut out by the pattern: log time, groups
-    m_groups: list[tuple[Any, ...]] = []
-    j_rows: list[tuple[int, dict[str, Any]]] = []  # records parsed by json.loads: log time, record
-    j_seq: list[int] = []  # place of each record of another shape among all records read (ties in time keep file order)
-    if cid is not None:
-        match = _RECORD_RE.match
-        for c in log.scan.chunks:
-            idx = c.index.get(cid)
-            if idx is None or not len(idx):
+    reader = SolveReader(log)
+    for c in reader.chunks:
+        reader.take(c, log.scan.chunk_data(c))
+    return reader.result()
+
+
+class SolveReader:
+    """The recorded fresh solves read chunk by chunk: ``take`` each chunk of ``chunks``
+    (in that order), then ``result()``.  Only copies are kept of a chunk's data,
+    so its buffer may be reused after ``take``."""
+
+    def __init__(self, log: Any):
+        self.cid = log.channel_id(fmt.TOPIC_SOLUTION)
+        self.chunks = [c for c in log.scan.chunks if c.index.get(self.cid) is not None] if self.cid is not None else []
+        self.m_times: list[int] = []  # records cut out by the pattern: log time, groups
+        self.m_groups: list[tuple[Any, ...]] = []
+        self.j_rows: list[tuple[int, dict[str, Any]]] = []  # records parsed by json.loads: log time, record
+        self.j_seq: list[int] = []  # place of each of those among all rows read (ties in time keep file order)
+
+    def take(self, c: Any, data: Any) -> None:
+        """Read this chunk's solution records out of its uncompressed records `data` (bytes-like)."""
+        idx = c.index[self.cid]
+        if not len(idx):
+            return
+        offs = idx[:, 1].astype(np.int64)
+        lens = u64_at(data, offs + 1).astype(np.int64)  # each message's record length
+        starts = (offs + _MSG_BODY).tolist()
+        ends = (offs + 9 + lens).tolist()
+        times = idx[:, 0].astype(np.int64).tolist()
+        found = list(map(_RECORD_RE.match, repeat(data), starts, ends))
+        if None not in found:  # the daemon's records only: no loop in Python
+            self.m_times += times
+            self.m_groups += map(_GROUPS, found)
+            return
+        for t, m, s, e in zip(times, found, starts, ends):
+            if m is not None:
+                self.m_times.append(t)
+                self.m_groups.append(m.groups())
                 continue
-            data = log.scan.chunk_data(c)
-            offs = idx[:, 1].astype(np.int64)
-            lens = u64_at(data, offs + 1).astype(np.int64)  # each message's record length
-            starts = (offs + _MSG_BODY).tolist()
-            ends = (offs + 9 + lens).tolist()
-            times = idx[:, 0].astype(np.int64).tolist()
-            found = list(map(match, repeat(data), starts, ends))
-            if None not in found:  # the daemon's records only: no loop in Python
-                m_times += times
-                m_groups += map(_GROUPS, found)
-                continue
-            for t, m, s, e in zip(times, found, starts, ends):
-                if m is not None:
-                    m_times.append(t)
-                    m_groups.append(m.groups())
-                    continue
-                body = data[s:e]
-                if b'"solution":{' not in body:
-                    continue  # not a fresh solve (cached re-publish, stale, no data)
-                rec = json.loads(body)
-                if rec.get("fresh", True) and rec.get("solution") is not None:
-                    j_seq.append(len(m_times) + len(j_rows))
-                    j_rows.append((t, rec))
+            body = bytes(data[s:e])
+            if b'"solution":{' not in body:
+                continue  # not a fresh solve (cached re-publish, stale, no data)
+            rec = json.loads(body)
+            if rec.get("fresh", True) and rec.get("solution") is not None:
+                self.j_seq.append(len(self.m_times) + len(self.j_rows))
+                self.j_rows.append((t, rec))
+
+    def result(self) -> RecordedSolves:
+        """The fresh solves taken, in log-time order (equal times in file order)."""
+        return _columns(self.m_times, self.m_groups, self.j_rows, self.j_seq)
+
+
+def _columns(m_times: list[int], m_groups: list[tuple[Any, ...]], j_rows: list[tuple[int, dict[str, Any]]], j_seq: list[int]) -> RecordedSolves:
     # pattern rows, whole columns at once
     if m_groups:
         g_sample, g_fresh, g_status, g_method, g_pos, g_quat = zip(*m_groups)

@@ -29,8 +29,8 @@ from hexapose.solvers.errors import HexaposeError
 
 from . import format as fmt
 from .batchdecode import Decoded, decode_frames
-from .logread import Log
-from .recorded import RecordedSolves, recorded_solves
+from .logread import FrameReader, Frames, Log
+from .recorded import RecordedSolves, SolveReader
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 
@@ -183,7 +183,11 @@ def rebuild_sets(log: Log, codec: Any, required: Sequence[str], progress: Callab
     passed) goes frame by frame through the daemon's Assembler.
     Returns (sets, decoded frames, "fast" | "daemon").
     """
-    frames = log.frames(fmt.TOPIC_RX, progress=progress)
+    return sets_of_frames(log, codec, log.frames(fmt.TOPIC_RX, progress=progress), required, fast=fast)
+
+
+def sets_of_frames(log: Log, codec: Any, frames: Frames, required: Sequence[str], *, fast: bool = True) -> tuple[SetTable, Decoded, str]:
+    """:func:`rebuild_sets` on frames already read."""
     dec = decode_frames(codec, frames)
     rate = float(log.config.get("loop", {}).get("rate_hz", 0) or 0)
     resync = max(0.1, 20.0 / rate) if rate > 0 else 0.1
@@ -429,11 +433,30 @@ def _resolve(log: Log, method: str | None, geometry: Any, progress: Callable[[in
     refine = bool(cfg.get("refine", True))
     g = geometry if geometry is not None else log.geometry()
     codec = log.codec()
-    sets, dec, how = rebuild_sets(log, codec, required_names(g, legs), progress=progress, fast=fast)
+    frames, recorded = _read(log, progress)
+    sets, dec, how = sets_of_frames(log, codec, frames, required_names(g, legs), fast=fast)
     P, Q, statuses, methods, used_batch = solve_sets(g, sets, use_method, legs, refine, batch=batch)
     rep = Replayed(sets, P, Q, statuses, methods, use_method, legs, refine, batch=used_batch, decoded_frames=len(dec.index), rejects=dec.rejects, recorded_method=recorded_method, assembler=how)
-    _match(log, rep, check_inputs, recorded_solves(log))
+    _match(log, rep, check_inputs, recorded)
     return rep
+
+
+def _read(log: Log, progress: Callable[[int, int], None] | None) -> tuple[Frames, RecordedSolves]:
+    """The input frames and the recorded solves, in one pass over the chunks (each
+    decompressed once into a reused buffer, both readers take it while it is hot)."""
+    frames = FrameReader(log, fmt.TOPIC_RX)
+    solves = SolveReader(log)
+    want = {c.start for c in frames.chunks} | {c.start for c in solves.chunks}
+    chunks = [c for c in log.scan.chunks if c.start in want]
+    in_frames, in_solves = {c.start for c in frames.chunks}, {c.start for c in solves.chunks}
+    for k, (c, data) in enumerate(log.scan.buffers(chunks)):
+        if c.start in in_frames:
+            frames.take(c, data)
+        if c.start in in_solves:
+            solves.take(c, data)
+        if progress is not None:
+            progress(k + 1, len(chunks))
+    return frames.result(), solves.result()
 
 
 def _match(log: Log, rep: Replayed, check_inputs: bool, rec: RecordedSolves) -> None:

@@ -148,6 +148,26 @@ class Scan:
                 self._cached += len(data)
         return data
 
+    def buffers(self, chunks: list[ChunkInfo]) -> Iterator[tuple[ChunkInfo, Any]]:
+        """(chunk, its uncompressed records) for one pass over `chunks`.
+
+        A chunk already in the cache comes from there; any other zstd chunk is
+        decompressed into one buffer reused for every chunk and is valid only
+        until the next item (keep copies, not views).  Fresh memory for each
+        chunk would cost a page fault per 4 kB touched the first time (a third
+        of the decompression time) and would leave the data cold in the cache
+        for its readers; nothing is added to the cache."""
+        todo = [c for c in chunks if c.start not in self._cache and c.compression == "zstd" and _zstd is not None]
+        buf = bytearray(max((c.uncompressed_size for c in todo), default=0))
+        for c in chunks:
+            data = self._cache.get(c.start)
+            if data is None and c.compression == "zstd" and _zstd is not None:
+                view = memoryview(buf)[: c.uncompressed_size]
+                _zstd_into(view, memoryview(self._buf)[c.data_start : c.data_start + c.data_len])
+                yield c, view
+            else:
+                yield c, data if data is not None else self.chunk_data(c)
+
     def close(self) -> None:
         self._cache.clear()
         self._cached = 0
@@ -171,6 +191,19 @@ def _zstd_decompressor() -> Any:
     if d is None:
         d = _ZSTD.d = _zstd.ZstdDecompressor()
     return d
+
+
+def _zstd_into(out: memoryview, data: Any) -> None:
+    """Decompress one zstd chunk into `out`, which must be exactly its uncompressed size."""
+    got = 0
+    with _zstd_decompressor().stream_reader(data) as r:
+        while got < len(out):
+            n = r.readinto(out[got:])
+            if not n:
+                break
+            got += n
+    if got != len(out):
+        raise LogError(f"chunk holds {got} bytes, its header says {len(out)}")
 
 
 def _decompress(compression: str, data: Any, size: int) -> bytes:
