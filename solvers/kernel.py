@@ -18,8 +18,8 @@ L7..L9 (passive), then per leg with encoders t1_i, t2_i.  Residuals are
 *measured minus predicted*, weighted by 1/sigma of each sensor.
 
 The per-tick hot path is :func:`gauss_newton_step` (the weighted step at a
-candidate, the same numbers as :func:`linearise`, :func:`normal_equations`
-and :func:`solve_normal` in sequence, without storing the Jacobian), the
+candidate, what :func:`linearise`, :func:`normal_equations` and
+:func:`solve_normal` give in sequence, without storing the Jacobian), the
 candidate gate :func:`gate_residuals` and :func:`residuals` at the refined
 pose; every loop there runs over flat per-leg constants (``Consts.legc``,
 ``lenc``, ``axc``) and the per-pattern encoder list ``Obs.encl``.
@@ -521,16 +521,39 @@ def solve_normal(N: list[list[float]], g: Sequence[float]) -> tuple[list[float] 
 # --------------------------------------------------------------------------- fused Gauss-Newton step
 
 
+def _gn_plan(C: Consts, o: Obs) -> tuple[list[tuple[Any, ...]], list[tuple[Any, ...]]]:
+    """Per sensor pattern (cached in C.extra): the plain length rows and the legs with encoders of gauss_newton_step.
+
+    plain: (column, a, b, weight) of every length whose leg has no encoder (passive legs included);
+    inst: (leg, has t2, column of t1, a, b, u, v, w) of every leg with encoders.
+    """
+    has_enc = [False] * 6
+    inst = []
+    col = 6 + len(o.P)
+    for i, has2 in o.encl:
+        has_enc[i] = True
+        inst.append((i, has2, col) + C.legc[i] + C.axc[i])
+        col += 2 if has2 else 1
+    plain = [(k,) + C.lenc[k] + (C.lenw[k],) for k in range(6 + len(o.P)) if k >= 6 or not has_enc[k]]
+    plan = (plain, inst)
+    if len(C.extra) > 4096:
+        C.extra.clear()
+    C.extra[("gn", o.key)] = plan
+    return plan
+
+
 def gauss_newton_step(C: Consts, o: Obs, p: Vec, R: Mat) -> tuple[list[float], float, list[float] | None, float]:
     """One weighted Gauss-Newton step at (p, R): (res, |res|^2, dx or None, g.dx).
 
-    The same numbers as :func:`linearise`, :func:`normal_equations` and
-    :func:`solve_normal` in sequence (same operations in the same order, so
-    bit-identical), but the Jacobian rows are accumulated into J^T J and J^T r
-    as they are formed instead of being stored: the per-tick hot path needs
-    only the step.  res: weighted residuals in Obs order; dx = (dp m, dtheta
-    rad) or None when the normal matrix is singular; g.dx (g = J^T r) gives the
-    linearised cost after the step, |res|^2 - g.dx.
+    What :func:`linearise`, :func:`normal_equations` and :func:`solve_normal`
+    give in sequence (res exactly; J^T J and J^T r summed in another order, so
+    dx to round-off), without storing the Jacobian: the rows are accumulated
+    as they are formed, and the three rows of a leg with both encoders
+    (length, t1, t2: all of the form (x, q x x)) as one block.  The per-tick
+    hot path needs only the step.  res: weighted residuals in Obs order; dx =
+    (dp m, dtheta rad) or None when the normal matrix is singular (pivot test
+    of solve_normal); g.dx (g = J^T r) gives the linearised cost after the
+    step, |res|^2 - g.dx.
     """
     px, py, pz = p
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
@@ -542,10 +565,14 @@ def gauss_newton_step(C: Consts, o: Obs, p: Vec, R: Mat) -> tuple[list[float], f
     n44 = n45 = 0.0
     n55 = 0.0
     g0 = g1 = g2 = g3 = g4 = g5 = 0.0
-    res: list[float] = []
-    legs: list[tuple[float, ...]] = []
-    # actuated lengths, then passive lengths: row = w (n, q x n), n the unit leg direction
-    for (ax, ay, az, bx, by, bz), w, Lm in zip(C.lenc, C.lenw, o.L + o.P if o.P else o.L):
+    plan = C.extra.get(("gn", o.key))
+    if plan is None:
+        plan = _gn_plan(C, o)
+    plain, inst = plan
+    res = [0.0] * o.n
+    L = o.L + o.P if o.P else o.L
+    # lengths of legs without encoders (and passive legs): row = w (n, q x n), n the unit leg direction
+    for col, ax, ay, az, bx, by, bz, w in plain:
         qx = r00 * bx + r01 * by + r02 * bz
         qy = r10 * bx + r11 * by + r12 * bz
         qz = r20 * bx + r21 * by + r22 * bz
@@ -553,9 +580,7 @@ def gauss_newton_step(C: Consts, o: Obs, p: Vec, R: Mat) -> tuple[list[float], f
         dy = py + qy - ay
         dz = pz + qz - az
         rho = sqrt(dx * dx + dy * dy + dz * dz)
-        legs.append((dx, dy, dz, qx, qy, qz, rho))
-        r = (Lm - rho) * w
-        res.append(r)
+        res[col] = r = (L[col] - rho) * w
         k = w / rho
         j0, j1, j2 = dx * k, dy * k, dz * k
         j3, j4, j5 = qy * j2 - qz * j1, qz * j0 - qx * j2, qx * j1 - qy * j0
@@ -566,56 +591,67 @@ def gauss_newton_step(C: Consts, o: Obs, p: Vec, R: Mat) -> tuple[list[float], f
         n44 += j4 * j4; n45 += j4 * j5
         n55 += j5 * j5
         g0 += j0 * r; g1 += j1 * r; g2 += j2 * r; g3 += j3 * r; g4 += j4 * r; g5 += j5 * r  # fmt: skip
-    # encoders: rows of t1 (and t2) of each instrumented leg, as in linearise
-    wE = C.wE
+    # Legs with encoders: the rows of the length, t1 and t2 all have the form (x, q x x) with the leg's
+    # q = R b.  Their sum is [S, S Q^T; Q S, Q S Q^T] with S = sum x x^T, Q = [q]x, and g gets
+    # (v, q x v) with v = sum r x: fewer products than row by row.
+    wL, wE = C.wL, C.wE
     atan2 = math.atan2
+    pi = math.pi
     enc = o.enc
-    for i, has2 in o.encl:
+    for i, has2, c1, ax, ay, az, bx, by, bz, u0, u1, u2, v0, v1, v2, w0, w1, w2 in inst:
+        qx = r00 * bx + r01 * by + r02 * bz
+        qy = r10 * bx + r11 * by + r12 * bz
+        qz = r20 * bx + r21 * by + r22 * bz
+        dx = px + qx - ax
+        dy = py + qy - ay
+        dz = pz + qz - az
+        rho = sqrt(dx * dx + dy * dy + dz * dz)
+        res[i] = rl = (L[i] - rho) * wL
+        k = wL / rho
+        a0, a1, a2 = dx * k, dy * k, dz * k
+        # t1 = atan2(Y, X) in the U-joint frame
         e = enc[i]
-        dx, dy, dz, qx, qy, qz, rho = legs[i]
-        u0, u1, u2, v0, v1, v2, w0, w1, w2 = C.axc[i]
         X = dx * w0 + dy * w1 + dz * w2
         Y = -(dx * v0 + dy * v1 + dz * v2)
         hh = X * X + Y * Y
         if hh < 1e-300:
             hh = 1e-300
-        a = e[0] - atan2(Y, X)  # type: ignore[index]
-        if not -math.pi < a <= math.pi:
-            a = wrap(a)
-        r = a * wE
-        res.append(r)
+        t = e[0] - atan2(Y, X)  # type: ignore[index]
+        if not -pi < t <= pi:
+            t = wrap(t)
+        res[c1] = r1 = t * wE
         k = -wE / hh
-        j0 = k * (X * v0 + Y * w0)
-        j1 = k * (X * v1 + Y * w1)
-        j2 = k * (X * v2 + Y * w2)
-        j3, j4, j5 = qy * j2 - qz * j1, qz * j0 - qx * j2, qx * j1 - qy * j0
-        n00 += j0 * j0; n01 += j0 * j1; n02 += j0 * j2; n03 += j0 * j3; n04 += j0 * j4; n05 += j0 * j5
-        n11 += j1 * j1; n12 += j1 * j2; n13 += j1 * j3; n14 += j1 * j4; n15 += j1 * j5
-        n22 += j2 * j2; n23 += j2 * j3; n24 += j2 * j4; n25 += j2 * j5
-        n33 += j3 * j3; n34 += j3 * j4; n35 += j3 * j5
-        n44 += j4 * j4; n45 += j4 * j5
-        n55 += j5 * j5
-        g0 += j0 * r; g1 += j1 * r; g2 += j2 * r; g3 += j3 * r; g4 += j4 * r; g5 += j5 * r  # fmt: skip
+        b0 = k * (X * v0 + Y * w0)
+        b1 = k * (X * v1 + Y * w1)
+        b2 = k * (X * v2 + Y * w2)
+        s00 = a0 * a0 + b0 * b0; s01 = a0 * a1 + b0 * b1; s02 = a0 * a2 + b0 * b2
+        s11 = a1 * a1 + b1 * b1; s12 = a1 * a2 + b1 * b2; s22 = a2 * a2 + b2 * b2
+        y0 = rl * a0 + r1 * b0; y1 = rl * a1 + r1 * b1; y2 = rl * a2 + r1 * b2  # fmt: skip
         if has2:
-            # the t2 row of the same leg: dt2/dd = (h u - (s/h) d_perp) / rho^2, d_perp = d - s u
+            # t2 = atan2(s, h): dt2/dd = (h u - (s/h) d_perp) / rho^2, d_perp = d - s u
             s = dx * u0 + dy * u1 + dz * u2
             h = sqrt(hh)
-            r = (e[1] - atan2(s, h)) * wE  # type: ignore[index,operator]
-            res.append(r)
+            res[c1 + 1] = r2 = (e[1] - atan2(s, h)) * wE  # type: ignore[index,operator]
             k1 = wE * h / (rho * rho)
             k2 = wE * s / (h * rho * rho)
-            j0 = k1 * u0 - k2 * (dx - s * u0)
-            j1 = k1 * u1 - k2 * (dy - s * u1)
-            j2 = k1 * u2 - k2 * (dz - s * u2)
-            j3, j4, j5 = qy * j2 - qz * j1, qz * j0 - qx * j2, qx * j1 - qy * j0
-            n00 += j0 * j0; n01 += j0 * j1; n02 += j0 * j2; n03 += j0 * j3; n04 += j0 * j4; n05 += j0 * j5
-            n11 += j1 * j1; n12 += j1 * j2; n13 += j1 * j3; n14 += j1 * j4; n15 += j1 * j5
-            n22 += j2 * j2; n23 += j2 * j3; n24 += j2 * j4; n25 += j2 * j5
-            n33 += j3 * j3; n34 += j3 * j4; n35 += j3 * j5
-            n44 += j4 * j4; n45 += j4 * j5
-            n55 += j5 * j5
-            g0 += j0 * r; g1 += j1 * r; g2 += j2 * r; g3 += j3 * r; g4 += j4 * r; g5 += j5 * r  # fmt: skip
-    # |res|^2 in row order (a C loop; the same sequential sum as rr += r * r)
+            c0 = k1 * u0 - k2 * (dx - s * u0)
+            c1_ = k1 * u1 - k2 * (dy - s * u1)
+            c2 = k1 * u2 - k2 * (dz - s * u2)
+            s00 += c0 * c0; s01 += c0 * c1_; s02 += c0 * c2
+            s11 += c1_ * c1_; s12 += c1_ * c2; s22 += c2 * c2
+            y0 += r2 * c0; y1 += r2 * c1_; y2 += r2 * c2  # fmt: skip
+        # T = S Q^T (the translation-rotation block), then Q T (the rotation block)
+        t00 = qy * s02 - qz * s01; t01 = qz * s00 - qx * s02; t02 = qx * s01 - qy * s00
+        t10 = qy * s12 - qz * s11; t11 = qz * s01 - qx * s12; t12 = qx * s11 - qy * s01
+        t20 = qy * s22 - qz * s12; t21 = qz * s02 - qx * s22; t22 = qx * s12 - qy * s02
+        n00 += s00; n01 += s01; n02 += s02; n11 += s11; n12 += s12; n22 += s22
+        n03 += t00; n04 += t01; n05 += t02; n13 += t10; n14 += t11; n15 += t12; n23 += t20; n24 += t21; n25 += t22
+        n33 += qy * t20 - qz * t10; n34 += qy * t21 - qz * t11; n35 += qy * t22 - qz * t12
+        n44 += qz * t01 - qx * t21; n45 += qz * t02 - qx * t22
+        n55 += qx * t12 - qy * t02
+        g0 += y0; g1 += y1; g2 += y2
+        g3 += qy * y2 - qz * y1; g4 += qz * y0 - qx * y2; g5 += qx * y1 - qy * y0  # fmt: skip
+    # |res|^2 in Obs order (a C loop)
     rr = sum(map(operator.mul, res, res))
     # solve_normal, unrolled (the same operations as _chol_solve6)
     tol = 1e-14 * max(n00, n11, n22, n33, n44, n55)

@@ -148,7 +148,8 @@ class _Lin:
 
     The step comes from :func:`.kernel.gauss_newton_step`, which does not keep
     the Jacobian rows; ``rows`` and ``chol`` (needed only to name the worst
-    sensor) are rebuilt on first use from the same pose, with the same numbers.
+    sensor) are rebuilt on first use from the same pose (the same matrix to
+    round-off).
     """
 
     __slots__ = ("C", "o", "p", "R", "res", "_rows", "_chol", "dx", "rr", "chi2_lin", "step", "score")
