@@ -277,7 +277,9 @@ class FrameReader:
         if self._gathered:
             assert self.lay is not None
             g = self._gathered
-            parts.append(self.lay.parse(np.concatenate(g) if len(g) > 1 else g[0]))
+            rows = np.empty((sum(len(x) for x in g), len(self.lay.cols)), np.uint8)  # C order: one copy, no re-layout later
+            np.concatenate(g, out=rows)
+            parts.append(self.lay.parse(rows))
             seqs.append(np.concatenate(self._seq))
         for f, seq in self._json:
             parts.append(f)
