@@ -81,3 +81,23 @@ def test_a_channel_without_the_fixed_layout_is_read_with_json(tmp_path: Path) ->
     assert got.t_ns.tolist() == [t for _, t in frames]
     assert got.id.tolist() == [m.arbitration_id for m, _ in frames]
     assert [bytes(got.data[i, : got.dlc[i]]) for i in range(len(got)) if not got.remote[i]] == [bytes(m.data) for m, _ in frames if not m.is_remote_frame]
+
+
+def test_one_pass_buffers_hold_each_chunks_records(tmp_path: Path) -> None:
+    """Scan.buffers: the same bytes as chunk_data for every chunk, cached or not, through one reused buffer."""
+    rec = Recorder(tmp_path, fsync=False, chunk_seconds=0.01).start()
+    frames = _odd_frames(1000, seed=3)
+    for k in range(30):
+        for m, t in frames:
+            rec.frame_in(m, t + k * 10**10)
+    rec.close()
+    with Log(rec.files[0]) as log:
+        chunks = log.scan.chunks
+        cache = log.scan._cache  # noqa: SLF001
+        before = set(cache)
+        assert 0 < len(before) < len(chunks)  # some chunks cached by the scan, some not
+        got = [(c, bytes(d)) for c, d in log.scan.buffers(chunks)]
+        assert set(cache) == before  # the pass added nothing to the cache
+        want = [log.scan.chunk_data(c) for c in chunks]
+    assert [c for c, _ in got] == chunks
+    assert [d for _, d in got] == want
