@@ -1654,7 +1654,9 @@ def solve_batch(
         refined=np.zeros(N, dtype=bool), n_candidates=np.zeros(N, dtype=np.int64),
         worst=np.full(N, "", dtype=object), alt_position=np.full((N, 3), np.nan), alt_quaternion=np.full((N, 4), np.nan),
     )  # fmt: skip
-    if N == 0 or (np.all(h1 == h1[0]) and np.all(h2 == h2[0])):  # one sensor pattern (the common case)
+    if N == 0:
+        keys, inverse = np.zeros(0), np.zeros(0, dtype=np.intp)
+    elif np.all(h1 == h1[0]) and np.all(h2 == h2[0]):  # one sensor pattern (the common case)
         keys, inverse = np.zeros(1), np.zeros(N, dtype=np.intp)
     else:
         code = (h1.astype(np.int64) @ (1 << np.arange(6))) + (h2.astype(np.int64) @ (1 << np.arange(6, 12)))

@@ -178,3 +178,16 @@ def test_batch_fast_path_fallbacks_match_the_general_path(monkeypatch: pytest.Mo
             assert np.allclose(getattr(b, f), getattr(ref, f), rtol=1e-9, atol=1e-12), (name, f)
         for f in ("status", "iterations", "refined", "n_candidates", "worst"):
             assert np.array_equal(getattr(b, f), getattr(ref, f)), (name, f)
+
+
+def test_batch_empty_and_single_row(general: Geometry) -> None:
+    """Zero rows give an empty result; one row agrees with solve (the fast path's smallest chunk)."""
+    pos, q = workspace_poses(general, 1, seed=13)
+    L, t1, t2, _ = readings(general, "four_angles", inverse_kinematics_batch(general, pos, q))
+    empty = solve_batch(general, L[:0], t1[:0], t2[:0], method="four_angles")
+    assert len(empty) == 0 and empty.position.shape == (0, 3)
+    one = solve_batch(general, L, t1, t2, method="four_angles")
+    s = solve(general, row_measurement(L, t1, t2, None, 0), "four_angles")
+    assert one.status[0] == STATUS_CODES[s.status] and np.allclose(one.position[0], s.pose.position, atol=1e-12)
+    with pytest.raises(ValueError):
+        solve_batch(general, L, t1, t2, threads=0)
