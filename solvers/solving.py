@@ -471,7 +471,6 @@ def solve(
     if not _in_ranges(C, o):
         why = _check_ranges(C, o)
         return Solution(None, Status.NO_SOLUTION, method, message=why)
-        return Solution(None, Status.NO_SOLUTION, method, message=why)
     if method == "lengths_only":
         return newton(geometry, measurement, prior, _C=C, _o=o)
     if method == "four_angles":
