@@ -142,8 +142,9 @@ class _Compact:
 
     Only the ~50 bytes replay reads of each ~200-byte message are gathered,
     into rows whose 8-byte groups are aligned: the last 8 digits of sec, nsec
-    and id are read as uint64 words, the hex payload as uint16 pairs.  cols: byte offsets from the start of the
-    MCAP Message record; the other attributes: column of each field in a row.
+    and id are read as uint64 words, the hex payload as uint16 pairs.
+    cols: byte offsets from the start of the MCAP Message record; the other
+    attributes: column of each field in a row.
     """
 
     def __init__(self, max_data: int):

@@ -11,8 +11,8 @@ Fast path: the daemon writes every record with one key order
 ``Solution.to_dict``), so one compiled pattern, matched at each record's known
 start and bounded by its end (``pattern.match(chunk, start, end)``: it cannot
 run into the next record), cuts out the few fields needed; the floats of all
-poses are then parsed by one ``np.fromstring`` call (the same correctly rounded
-decimal -> double conversion as ``float``).  Any record of another shape
+positions, then of all quaternions, are parsed by one ``np.fromstring`` call
+each (the same correctly rounded decimal -> double conversion as ``float``).  Any record of another shape
 (another writer, a future key order, NaN written as null) is parsed with
 ``json.loads``: the result is the same, only slower.
 """

@@ -1,5 +1,9 @@
 """Re-solve a log offline: raw frames -> coherent sets -> poses, and compare.
 
+0. One pass over the chunks (:meth:`hexapose.replay.scan.Scan.buffers`, each
+   decompressed once into a reused buffer) feeds both the frame reader
+   (:class:`hexapose.replay.logread.FrameReader`) and the reader of the
+   recorded solves (:class:`hexapose.replay.recorded.SolveReader`).
 1. The /can/rx frames are decoded with the codec built from the log's own DBC
    (:func:`hexapose.replay.batchdecode.decode_frames`, the codec's tables
    applied to whole arrays).
