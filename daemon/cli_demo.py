@@ -251,6 +251,7 @@ def run_demo(
             sim_cpu["s"] = time.thread_time() - c0
 
     sim.run = sim_run  # type: ignore[method-assign]
+    sim.prepare(duration=duration)  # no numpy chunks computed while the daemon runs
     try:
         if consumer:
             checker.start()

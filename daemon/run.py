@@ -6,12 +6,12 @@ deadlines: no drift).  In each slot the loop receives frames (decoding and
 assembling them as they arrive) and runs exactly one tick:
 
 - trigger "data" (default): as soon as a newer coherent sample set is
-  complete, else at 60 % of the slot (so that the tick still ends in its slot).
+  complete, else at 50 % of the slot (so that the tick still ends in its slot).
   A set completing after the previous slot's tick may be solved up to T/2
   before its slot starts; two ticks are always at least T/4 apart.  A tick
   serves the slot its data arrived in (by the frames' bus timestamps), so a
   set read late is a miss of that slot's deadline.
-  The slot phase is locked to the sensors (sets complete ~1/4 into a slot,
+  The slot phase is locked to the sensors (sets complete ~1/10 into a slot,
   corrected by at most 5 % of T per tick; the first set, and the first after
   more than 10 slots without one, snaps the grid to it), so each set is solved
   right away;
@@ -41,7 +41,7 @@ import sys
 import threading
 import time
 from collections import Counter, deque
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 import can
 
@@ -57,14 +57,18 @@ log = logging.getLogger("hexapose.daemon")
 
 BusFactory = Callable[[], can.BusABC]
 
-DATA_CUTOFF = 0.6
+DATA_CUTOFF = 0.5
 """trigger "data": a slot without a new coherent set ticks at this fraction of T (stale check)."""
 EARLY = 0.5
 """trigger "data": a slot's tick may run this fraction of T before the slot starts (a set that came late in the previous slot)."""
 MIN_GAP = 0.25
 """trigger "data": fraction of T that at least separates two ticks."""
-PHASE_TARGET = 0.25
-"""trigger "data": where in its slot (fraction of T) a sample set should complete."""
+PHASE_TARGET = 0.1
+"""trigger "data": where in its slot (fraction of T) a sample set should complete.
+
+Early in the slot leaves the tick most of the period (at 1 kHz, 0.25 gave ~60 %
+more misses than 0.1 in alternating 20 s runs); a set that comes earlier still
+lands in the previous slot, which has had its tick, so it serves its own slot."""
 RELOCK_SLOTS = 10
 """trigger "data": a new set after this many slots without one re-acquires the phase (snaps the grid to it)."""
 PHASE_GAIN = 0.1
@@ -156,6 +160,8 @@ class Daemon:
         self._status_server: Any = None
         self._last_status_line = ""
         self._next_status_notify = 0.0
+        self._periodic_job: Iterator[None] | None = None
+        self._periodic_since = 0.0
         self._next_diag = 0.0
         self.loop_cpu = 0.0
         self.loop_wall = 0.0
@@ -560,6 +566,8 @@ class Daemon:
             # still serves that slot), never one a new set served before, never a future one.
             j = k
             grid = t0
+            set_phase: float | None = None
+            wake_ms: float | None = None
             latest = state.assembler.latest
             if data_trigger and out.fresh and latest is not None:
                 # arrival = the newest frame's bus timestamp (the kernel's receive time on
@@ -569,13 +577,14 @@ class Daemon:
                 j = min(k, max(last_fresh + 1, int((arrival - t0) // T)))
                 locked = last_fresh >= 0 and j - last_fresh <= RELOCK_SLOTS
                 last_fresh, last_fresh_time = j, now
-                # Phase lock: sets arrive ~1/4 into the slot they serve, so each is solved
+                # Phase lock: sets arrive ~1/10 into the slot they serve, so each is solved
                 # right away.  Bounded correction (<= 5 % of T): deadlines stay absolute.  A
                 # set that had to serve the next slot (its own was taken) reads as early and
                 # slides the grid back over a few ticks.
                 phase = (arrival - (t0 + j * T)) / T
                 d.phase.push(phase)
                 d.wake.push(now - arrival)
+                set_phase, wake_ms = phase, (now - arrival) * 1e3
                 if locked:
                     shift = PHASE_GAIN * max(-0.5, min(0.5, phase - PHASE_TARGET)) * T
                 else:
@@ -619,6 +628,8 @@ class Daemon:
                         "time": time.time(),
                         "late_ms": (end - slot_end) * 1e3,
                         "tick_start_phase": (now - (grid + j * T)) / T,
+                        "set_phase": set_phase,  # where in its slot the set arrived (None: no new set)
+                        "wake_ms": wake_ms,  # set arrival -> tick start
                         "tick_wall_ms": (end - now) * 1e3,
                         "tick_cpu_ms": (time.thread_time() - c0) * 1e3,
                     }
@@ -627,8 +638,7 @@ class Daemon:
                 # only a tick that ended on time feeds the watchdog (an extra tick for a slot
                 # whose stale check already ran is not a miss, but not proof of timeliness either)
                 self.notifier.watchdog(end)
-            if end >= self._next_status_notify and (slot_end - end >= min(5e-4, 0.4 * T) or end - self._next_status_notify > 1.0):
-                self._periodic(end)  # once a second, in a tick that left slack (postponed at most 1 s)
+            self._periodic(end, slot_end - end)  # once a second, sliced over ticks that left slack
         self.loop_cpu = time.thread_time() - cpu0
         self.loop_wall = time.perf_counter() - wall0
         self._slot = k
@@ -664,16 +674,40 @@ class Daemon:
             rec["solution"] = sol.to_dict()
         return rec
 
-    def _periodic(self, now: float) -> None:
-        """Once a second: systemd STATUS= (when it changed) and a diagnostics record."""
-        self._next_status_notify = now + 1.0
+    def _periodic_steps(self) -> Iterator[None]:
+        """Once a second: systemd STATUS= (when it changed) and a diagnostics record, in
+        slices of at most ~0.1 ms, one per tick that left slack.  Done in one go it took
+        0.2-0.8 ms (a sort per 4096-sample window), so the tick after it started late: at
+        1 kHz that was a deadline miss a second."""
         self._wall_offset = time.time() - time.monotonic()  # follows NTP slewing / steps
         line = self.one_line()
         if line != self._last_status_line:
             self.notifier.status(line)
             self._last_status_line = line
-        if self.recorder is not None:
-            self.recorder.diagnostics(time.time_ns(), self.diagnostics())
+        if self.recorder is None:
+            return
+        yield
+        doc = self.diagnostics(windows=False)
+        for key, w, scale in self._windows():
+            yield
+            doc[key] = w.summary(scale)
+        yield
+        self.recorder.diagnostics(time.time_ns(), doc)
+
+    def _periodic(self, end: float, slack: float) -> None:
+        """Start the once-a-second job when due; run one slice of it in a tick with `slack` s left
+        (or anyway once it has waited a second)."""
+        if self._periodic_job is None:
+            if end < self._next_status_notify:
+                return
+            self._next_status_notify = end + 1.0
+            self._periodic_job = self._periodic_steps()
+            self._periodic_since = end
+        if slack >= min(5e-4, 0.4 * self.config.loop.period) or end - self._periodic_since > 1.0:
+            try:
+                next(self._periodic_job)
+            except StopIteration:
+                self._periodic_job = None
 
     def _shutdown(self) -> None:
         self.notifier.stopping()
@@ -703,8 +737,21 @@ class Daemon:
             f"{d.ticks} ticks, {d.deadline_misses} misses, {d.stale_ticks} stale; {lat_s}"
         )
 
-    def diagnostics(self) -> dict[str, Any]:
-        """Every diagnostic (counters, windows in ms), JSON-able."""
+    def _windows(self) -> tuple[tuple[str, Any, float], ...]:
+        """(key, window, scale) of every sliding window in the diagnostics."""
+        d = self.state.diag
+        return (
+            ("latency_ms", d.latency, 1e3),
+            ("solve_time_ms", d.solve_time, 1e3),
+            ("jitter_ms", d.jitter, 1e3),
+            ("set_phase", d.phase, 1.0),
+            ("wake_ms", d.wake, 1e3),
+            ("tick_cpu_ms", d.tick_cpu, 1e3),
+        )
+
+    def diagnostics(self, windows: bool = True) -> dict[str, Any]:
+        """Every diagnostic (counters, windows in ms), JSON-able.  windows=False leaves the
+        window summaries out (the loop adds them one per tick, see :meth:`_periodic_steps`)."""
         d = self.state.diag
         a = self.state.assembler
         accepted = _snapshot(getattr(self.codec, "accepted", Counter()))
@@ -755,15 +802,10 @@ class Daemon:
                 "recent_errors": [{"time": t, "error": e} for t, e in list(self.bus_error_log)],
                 "channel_info": getattr(self.bus, "channel_info", None),
             },
-            "latency_ms": d.latency.summary(1e3),
-            "solve_time_ms": d.solve_time.summary(1e3),
-            "jitter_ms": d.jitter.summary(1e3),
-            "set_phase": d.phase.summary(1.0),
-            "wake_ms": d.wake.summary(1e3),
             "phase_shift_ms": self.phase_shift * 1e3,
             "phase_acquisitions": self.phase_acquisitions,
-            "tick_cpu_ms": d.tick_cpu.summary(1e3),
             "watchdog": {"interval_s": self.notifier.watchdog_interval, "sent": self.notifier.sent, "failures": self.notifier.failures},
+            **({key: w.summary(scale) for key, w, scale in self._windows()} if windows else {}),
         }
 
     def status_document(self) -> dict[str, Any]:

@@ -441,19 +441,31 @@ class Simulator:
 
     def _chunk_covers(self, k: int) -> bool:
         """Whether sample k's readings are already computed."""
-        return self._chunk is not None and self._chunk[0] <= k < self._chunk[0] + max(1, int(self.rate_hz // 10))
+        return self._chunk is not None and self._chunk[0] <= k < self._chunk[0] + len(self._chunk[1])
+
+    def _compute(self, k0: int, n: int) -> None:
+        t = (k0 + np.arange(n)) * self.period
+        pos, quat = self.trajectory.poses(t)
+        exact = inverse_kinematics_batch(self.geometry, pos, quat)
+        noisy = apply_noise_batch(exact, self.noise, self.rng)
+        self._chunk = (k0, pos, quat, noisy)
+
+    def prepare(self, duration: float | None = None, samples: int | None = None) -> None:
+        """Compute the readings of the whole run now (samples 0.. of `duration` s or `samples`).
+
+        In-process runs (demo, bench) call it before the daemon starts: the chunks a
+        running simulator computes (numpy, 0.3-0.6 ms holding the GIL every rate/10
+        samples) would otherwise interrupt the daemon's ticks.  About 200 bytes per sample."""
+        n = samples if samples is not None else (None if duration is None else max(1, int(round(duration * self.rate_hz))))
+        if n is not None:
+            self._compute(0, n)
 
     def _readings(self, k: int) -> tuple[Array, Array, dict[str, float]]:
-        """Pose and noisy readings of sample k (computed in vectorised chunks of rate/10 samples)."""
-        chunk_n = max(1, int(self.rate_hz // 10))
+        """Pose and noisy readings of sample k (computed in vectorised chunks of rate/10 samples,
+        unless :meth:`prepare` computed the whole run)."""
         if not self._chunk_covers(k):
-            k0 = k
-            t = (k0 + np.arange(chunk_n)) * self.period
-            pos, quat = self.trajectory.poses(t)
-            exact = inverse_kinematics_batch(self.geometry, pos, quat)
-            noisy = apply_noise_batch(exact, self.noise, self.rng)
-            self._chunk = (k0, pos, quat, noisy)
-        k0, pos, quat, noisy = self._chunk
+            self._compute(k, max(1, int(self.rate_hz // 10)))
+        k0, pos, quat, noisy = self._chunk  # type: ignore[misc]
         i = k - k0
         vals: dict[str, float] = {}
         for n in self.names:

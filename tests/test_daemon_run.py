@@ -21,6 +21,7 @@ from daemon_support import DaemonThread, Sensors, channel_name, make_config
 from hexapose.daemon import cli
 from hexapose.daemon.codec import Codec, PoseAssembler
 from hexapose.daemon.notify import Notifier
+from hexapose.daemon.run import PHASE_TARGET
 from hexapose.solvers import Pose, Solution, Status
 
 
@@ -305,7 +306,7 @@ def test_phase_is_acquired_at_start_and_after_a_gap() -> None:
             a0 = dt.daemon.phase_acquisitions
             assert a0 >= 1  # 1, or more when a loaded machine stalled the sensor thread > 10 slots
             phases = dt.daemon.state.diag.phase.values()
-            assert 0.1 < float(np.median(phases[5:])) < 0.4  # PHASE_TARGET = 0.25 of a slot
+            assert abs(float(np.median(phases[5:])) - PHASE_TARGET) < 0.15  # fraction of a slot
             sensors.pause()
             dt.wait_for(lambda t: t[-1].status == "stale")
             time.sleep(30 * cfg.loop.period)  # more than RELOCK_SLOTS slots without a set
