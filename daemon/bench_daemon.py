@@ -15,7 +15,9 @@ process, over wall time: loop, recorder and status together), stale ticks, misse
 cause and the wake-up time (set complete -> tick start).  Each rate runs twice: normal
 scheduling (the default unit), then with the loop thread at SCHED_FIFO 50 (``loop.
 sched_priority``, as the real-time drop-in; needs root or CAP_SYS_NICE, skipped
-otherwise; its figures are named "... SCHED_FIFO 50 ...").  ``quick``: 2 s per run.
+otherwise; its figures are named "... SCHED_FIFO 50 ...").  Before each rate, the
+scheduler floor: how often a do-nothing loop at that rate wakes later than the slack a
+tick has (the daemon cannot do better than that).  ``quick``: 2 s per run.
 """
 
 from __future__ import annotations
@@ -42,6 +44,30 @@ def _scenario(rate: float, fd: bool, duration: float, sched_priority: int = 0) -
         shutil.rmtree(logs, ignore_errors=True)
 
 
+def scheduler_floor(rate: float, duration: float, slack: float) -> dict[str, Any]:
+    """A do-nothing loop at `rate` Hz (absolute deadlines, sleep until each): how often this
+    machine wakes a thread more than `slack` (fraction of the period) late.
+
+    The daemon cannot do better than the platform: a wake-up that late is a deadline miss
+    for any loop whose tick starts there.  One thread, nothing else running in the process."""
+    import time
+
+    T = 1.0 / rate
+    mono = time.monotonic
+    t0 = mono()
+    n = int(duration * rate)
+    late: list[float] = []
+    for k in range(1, n + 1):
+        due = t0 + k * T
+        now = mono()
+        if due > now:
+            time.sleep(due - now)
+        late.append(mono() - due)
+    late.sort()
+    over = sum(1 for x in late if x > slack * T)
+    return {"n": n, "over": over, "p99_ms": late[int(0.99 * (n - 1))] * 1e3, "max_ms": late[-1] * 1e3}
+
+
 def run(quick: bool) -> list[dict[str, Any]]:
     """Each rate twice: normal scheduling (the default unit), then the loop thread at
     SCHED_FIFO 50 (the real-time drop-in; skipped where the process may not use it)."""
@@ -49,7 +75,14 @@ def run(quick: bool) -> list[dict[str, Any]]:
 
     duration = 2.0 if quick else 60.0
     out: list[dict[str, Any]] = []
+    from .run import PHASE_TARGET
+
     for rate, fd, miss_target in ((500.0, False, "0"), (1000.0, True, "< 0.1 %")):
+        fl = scheduler_floor(rate, duration, 1.0 - PHASE_TARGET)
+        out.append({"name": f"{rate:g} Hz scheduler floor: wake-ups later than {1.0 - PHASE_TARGET:g} T", "unit": "% of wake-ups",
+                    "median": 100.0 * fl["over"] / fl["n"], "p99": 100.0 * fl["over"] / fl["n"], "n": fl["n"],
+                    "note": f"a do-nothing loop sleeping to absolute deadlines, {duration:g} s, this process alone: {fl['over']} wake-ups "
+                            f"that late (a tick starting there misses), wake-up lateness p99 {fl['p99_ms']:.3f} ms, max {fl['max_ms']:.2f} ms"})
         out += _figures(_scenario(rate, fd, duration), rate, f"{rate:g} Hz", duration, miss_target)
         try:
             s = _scenario(rate, fd, duration, REALTIME_PRIORITY)
