@@ -56,7 +56,7 @@ class PoseChecker(threading.Thread):
     truth: sample counter -> (position, quaternion) filled by the simulator thread.
     """
 
-    def __init__(self, bus: can.BusABC, codec: Any, truth: dict[int, tuple[np.ndarray, np.ndarray]]):
+    def __init__(self, bus: can.BusABC, codec: Any, truth: dict[int, tuple[tuple[float, ...], tuple[float, ...]]]):
         super().__init__(daemon=True, name="hexapose-demo-consumer")
         from .codec import PoseAssembler
 
@@ -96,14 +96,16 @@ class PoseChecker(threading.Thread):
                 self.unmatched += 1
                 continue
             p, q = t
-            self.pos_err.append(float(np.linalg.norm(np.asarray(r.position) - p)))
-            self.rot_err.append(_quat_angle(np.asarray(r.quaternion), q))
+            # plain floats, no numpy: this thread shares the interpreter lock with the daemon's loop
+            x, y, z = r.position
+            self.pos_err.append(math.sqrt((x - p[0]) ** 2 + (y - p[1]) ** 2 + (z - p[2]) ** 2))
+            self.rot_err.append(_quat_angle(r.quaternion, q))
 
 
-def _quat_angle(a: np.ndarray, b: np.ndarray) -> float:
-    """Rotation angle (rad) between two unit quaternions (w, x, y, z)."""
-    a = a / np.linalg.norm(a)
-    d = abs(float(np.dot(a, b)))
+def _quat_angle(a: Any, b: Any) -> float:
+    """Rotation angle (rad) between two quaternions (w, x, y, z); `b` unit, `a` normalised here."""
+    na = math.sqrt(sum(float(v) * float(v) for v in a))
+    d = abs(sum(float(u) * float(v) for u, v in zip(a, b))) / na
     # 2 asin(|a x b|-ish): numerically better than 2 acos(d) for small angles
     return float(2.0 * math.atan2(math.sqrt(max(0.0, 1.0 - min(1.0, d * d))), d))
 
@@ -206,7 +208,7 @@ def run_demo(
     sim_bus = open_bus(interface=interface, channel=channel, fd=fd)
     send_only(sim_bus)
     consumer_bus = open_bus(interface=interface, channel=channel, fd=fd, can_filters=None) if consumer else None
-    truth: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    truth: dict[int, tuple[tuple[float, ...], tuple[float, ...]]] = {}
     sim = Simulator(
         g,
         Codec.from_dbc(config.bus.dbc, fd=fd),
@@ -219,7 +221,7 @@ def run_demo(
 
     def generate_and_remember(k: int) -> Any:
         s = generate(k)
-        truth[s.counter] = (np.asarray(s.position, dtype=float), np.asarray(s.quaternion, dtype=float))
+        truth[s.counter] = (tuple(float(v) for v in s.position), tuple(float(v) for v in s.quaternion))
         return s
 
     sim.generate_sample = generate_and_remember  # type: ignore[method-assign]
