@@ -446,6 +446,8 @@ def child_main(fd: int) -> int:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         os.nice(CHILD_NICE)
     except OSError:
+        # Under the systemd unit (SystemCallFilter=~@resources) both calls fail with EPERM:
+        # the child keeps the unit's policy (SCHED_FIFO 50 with the real-time drop-in).
         pass
     sock = socket.socket(fileno=fd)
     rec: Recorder | None = None
