@@ -105,8 +105,7 @@ def _figures(s: dict[str, Any], rate: float, tag: str, duration: float, miss_tar
     lat = s["latency_ms"]
     w = s["wake_ms"]
     cpu = s["tick_cpu_ms"]  # the daemon's sliding window: the last 4096 ticks
-    daemon_cpu_s = s["process_cpu_s"] - (s["sim_cpu_s"] if s["sim_cpu_s"] == s["sim_cpu_s"] else 0.0) + s["recorder_process_cpu_s"]
-    per_tick_all_us = 1e6 * daemon_cpu_s / ticks
+    per_tick_all_us = 1e6 * s["daemon_cpu_s"] / ticks
     return [
         {"name": f"{tag} deadline misses", "unit": "ticks", "median": s["deadline_misses"], "p99": s["deadline_misses"],
          "n": ticks, "target": miss_target if miss_target == "0" else "< 0.1 % of ticks", "note": note},

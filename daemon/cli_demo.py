@@ -289,6 +289,7 @@ def run_demo(
     d = daemon.diagnostics()
     # the recorder's child process (recording.process) is part of the daemon's CPU
     rec_cpu = float(getattr(daemon.recorder, "child_cpu_s", 0.0) or 0.0)
+    daemon_cpu = cpu - sim_cpu.get("s", 0.0) + rec_cpu  # every daemon thread plus the recorder's child, no simulator
     if os.environ.get("HEXAPOSE_DEMO_DEBUG"):
         print(json.dumps(d["recent_misses"], indent=0))
     rec = daemon.recorder.state() if daemon.recorder is not None else {"state": "off"}
@@ -310,7 +311,8 @@ def run_demo(
         "tick_cpu_ms": d["tick_cpu_ms"],
         "loop_cpu_percent": 100.0 * daemon.loop_cpu / daemon.loop_wall if daemon.loop_wall else 0.0,
         "process_cpu_percent": 100.0 * cpu / wall if wall else 0.0,
-        "daemon_cpu_percent": 100.0 * (cpu - sim_cpu.get("s", 0.0) + rec_cpu) / wall if wall else 0.0,
+        "daemon_cpu_percent": 100.0 * daemon_cpu / wall if wall else 0.0,
+        "daemon_cpu_s": daemon_cpu,
         "process_cpu_s": cpu,
         "recorder_process_cpu_s": rec_cpu,
         "sim_cpu_s": sim_cpu.get("s", math.nan),

@@ -583,8 +583,9 @@ class Daemon:
                 # slides the grid back over a few ticks.
                 phase = (arrival - (t0 + j * T)) / T
                 d.phase.push(phase)
-                d.wake.push(now - arrival)
-                set_phase, wake_ms = phase, (now - arrival) * 1e3
+                wake = now - arrival
+                d.wake.push(wake)
+                set_phase, wake_ms = phase, wake * 1e3
                 if locked:
                     shift = PHASE_GAIN * max(-0.5, min(0.5, phase - PHASE_TARGET)) * T
                 else:

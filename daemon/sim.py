@@ -645,14 +645,6 @@ class Simulator:
                         heapq.heappush(events, (next_sample + delay, seq, m))
                         seq += 1
                 k += 1
-                if self.realtime and not events and (n_total is None or k < n_total) and not self._chunk_covers(k):
-                    # The next chunk of readings (numpy, ~0.3-0.6 ms holding the GIL) is computed
-                    # half a period after this sample's frames, when a daemon sharing the process
-                    # (demo, bench) has finished its tick, not when its next frame wakes it.
-                    wait = next_sample + 0.5 * self.period - self.clock()
-                    if wait > 0:
-                        self.sleep(wait)
-                    self._readings(k)
         finally:
             self.stats.elapsed_s = self.clock() - t0
             self._close_truth()

@@ -51,10 +51,8 @@ from typing import Any, Mapping
 
 from hexapose.solvers.errors import RecordingError
 
-from .recorder import Recorder, _read_source
+from .recorder import _DIAG, _KIND_TOPIC, _RX, _SAMPLE, _SOLUTION, _TX, Recorder, _read_source
 
-_RX, _TX, _SAMPLE, _SOLUTION, _DIAG = range(5)
-_TOPICS = ("/can/rx", "/can/tx", "/hexapose/sample_set", "/hexapose/solution", "/hexapose/diagnostics")
 
 # message types (the first byte of every socket message)
 _INIT_PART = b"i"  # parent -> child: a part of the pickled Recorder arguments
@@ -177,7 +175,7 @@ class RecorderProcess:
             now = time.monotonic()
             if now >= self._next_send or len(self._batch) >= _BATCH_ITEMS or self._rotate_req:
                 self._next_send = now + SEND_EVERY_S
-                self._flush()
+                self.flush()
         else:
             self._dropped[_SOLUTION] += 1
 
@@ -187,20 +185,17 @@ class RecorderProcess:
             rec = dict(record)
             rec.setdefault("recorder", self.state())
             self._batch.append((_DIAG, t_ns, rec))
-            self._flush()
+            self.flush()
         else:
             self._dropped[_DIAG] += 1
-
-    def flush(self) -> None:
-        """Hand what is batched to the child now (what the socket refuses stays queued).  Never waits."""
-        self._flush()
 
     def pending(self) -> int:
         """Records this side still holds (batched or refused by a full socket)."""
         return self._out_records + len(self._batch)
 
-    def _flush(self) -> None:
-        """Queue the batch as messages and send what the socket takes now (never waits)."""
+    def flush(self) -> None:
+        """Hand what is batched to the child now: queue it as messages and send what the
+        socket takes (what it refuses stays queued).  Never waits."""
         batch = self._batch
         if len(batch) > 0:
             self._batch = []
@@ -296,7 +291,7 @@ class RecorderProcess:
         if self._closed:
             return
         self._closed = True
-        self._flush()
+        self.flush()
         self._accepting = False
         proc, sock = self._proc, self._sock
         if proc is None or sock is None:
@@ -374,7 +369,7 @@ class RecorderProcess:
             self._child_lost(f"the recorder process exited with code {proc.returncode}")
         dropped = list(self._dropped)
         by_topic = dict(c.get("dropped_by_topic") or {})
-        for t, n in zip(_TOPICS, dropped):
+        for t, n in zip(_KIND_TOPIC, dropped):
             if n:
                 by_topic[t] = by_topic.get(t, 0) + n
         state = c.get("state", "idle")
