@@ -21,6 +21,7 @@ import contextlib
 import datetime as _dt
 import math
 import os
+import uuid
 from collections import Counter
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
@@ -249,7 +250,12 @@ def run(job: Callable[..., dict[str, Any]], paths: Sequence[Any], *args: Any, da
     """
     from distributed import as_completed
 
-    futures = [dask_client.submit(job, p, *args, pure=False, key=f"{job.__name__}-{i}-{os.path.basename(p if isinstance(p, str) else p[0])}", **kwargs) for i, p in enumerate(paths)]
+    # A readable key per task, made unique per call: a key Dask already holds (an earlier run on
+    # the same client or shared scheduler that has not released it yet) would return that run's
+    # result instead of computing this one.
+    run_id = uuid.uuid4().hex[:8]
+    futures = [dask_client.submit(job, p, *args, pure=False, key=f"{job.__name__}-{i}-{os.path.basename(p if isinstance(p, str) else p[0])}-{run_id}", **kwargs)
+               for i, p in enumerate(paths)]
     index = {f.key: i for i, f in enumerate(futures)}
     results: list[dict[str, Any] | None] = [None] * len(paths)
     done = 0

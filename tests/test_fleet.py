@@ -124,3 +124,28 @@ def test_drift_flags_a_parameter_that_moved_between_days() -> None:
     moved = fleet.drift([day("2026-01-01", 1e-3), day("2026-01-02", 1e-3 + 2e-5)])
     assert not steady[0]["drifting"] and moved[0]["drifting"]
     assert moved[0]["days"][-1]["change"] == pytest.approx(2e-5) and moved[0]["days"][-1]["z"] > 10
+
+
+def test_a_second_run_on_the_same_client_computes_again(logs: list[Path], tmp_path: Path) -> None:
+    # Task keys name the job, the index and the file. Without a part unique to the run, a
+    # second run on a client (or a shared scheduler) that still held the first run's keys got
+    # the first run's results back: seen as "instant" repeat runs in `bench fleet`.
+    path = tmp_path / "rig-x.mcap"
+    shutil.copyfile(logs[0], path)
+    with fleet.client(workers=1) as c:
+        keys: list[str] = []
+        submit = c.submit
+
+        def spy(*args: object, **kwargs: object) -> object:
+            keys.append(str(kwargs["key"]))
+            return submit(*args, **kwargs)
+
+        c.submit = spy  # type: ignore[method-assign]
+        first = fleet.run(fleet.summarize_log, [str(path)], dask_client=c)
+        held = c.submit(fleet.summarize_log, str(path), pure=False, key=keys[0])  # the first run's key, still held
+        shutil.copyfile(logs[2], path)  # another log under the same name
+        second = fleet.run(fleet.summarize_log, [str(path)], dask_client=c)
+        del held
+    assert len(keys) == 3 and keys[0] != keys[2] and "-0-rig-x.mcap-" in keys[0]
+    assert first[0]["ok"] and second[0]["ok"]
+    assert (first[0]["machine"], second[0]["machine"]) == ("rig-a", "rig-b")
