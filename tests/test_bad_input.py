@@ -623,6 +623,15 @@ def test_run_check_rejects_what_run_could_not_use(tmp_path: Path, case: str) -> 
     assert_one_error(r)
 
 
+@pytest.mark.parametrize("case", ["garbage DBC", "CAN FD DBC in a classic profile", "DBC without the encoders the geometry needs"])
+def test_run_itself_rejects_a_dbc_it_could_not_use(tmp_path: Path, case: str) -> None:
+    # Not only --check: `run` stops with the same one-line error before it opens the bus.
+    (tmp_path / "garbage.dbc").write_text("VERSION nonsense {{{ BO_ 12 x\n")
+    cfg = RUN_CHECK_CASES[case](tmp_path)
+    r = cli(["run", "--config", str(cfg), "--duration", "0.2"])
+    assert_one_error(r)
+
+
 def test_run_check_passes_a_usable_configuration(tmp_path: Path) -> None:
     r = cli(["run", "--check", "--config", str(_config(tmp_path / "c.toml"))])
     assert r.code == 0 and '"interface": "virtual"' in r.out, r.err

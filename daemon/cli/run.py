@@ -91,7 +91,9 @@ def _do_run(args: argparse.Namespace) -> int:
     faulthandler.enable()  # a watchdog SIGABRT (or a crash) leaves every thread's traceback on stderr
     from hexapose.daemon.run import Daemon
 
-    daemon = Daemon(config)
+    # The same DBC check as --check: a DBC for another machine or profile is one error line and
+    # exit 1 before the bus opens, not a daemon that runs and never completes a set.
+    daemon = Daemon(config, codec=check_codec(config))
     daemon.run(duration=args.duration)
     logging.getLogger("hexapose.daemon").info("stopped (%s): %s", daemon.stop_reason or "end", daemon.one_line())
     return 0
