@@ -630,6 +630,7 @@ def test_run_itself_rejects_a_dbc_it_could_not_use(tmp_path: Path, case: str) ->
     cfg = RUN_CHECK_CASES[case](tmp_path)
     r = cli(["run", "--config", str(cfg), "--duration", "0.2"])
     assert_one_error(r)
+    assert "bus.dbc" in r.err or ".dbc" in r.err, r.err  # the DBC's own error, not a later one
 
 
 def test_run_check_passes_a_usable_configuration(tmp_path: Path) -> None:

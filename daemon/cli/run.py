@@ -75,12 +75,14 @@ def check_interface(config: DaemonConfig) -> None:
 
 def _do_run(args: argparse.Namespace) -> int:
     config = load_config(args.config)
+    # run checks its DBC as --check does: a DBC for another machine or profile is one error line
+    # and exit 1 before the bus opens, not a daemon that runs and never completes a set.
+    codec = check_codec(config)
     if args.check:
         import json
 
         from hexapose.daemon.loop import DaemonState
 
-        codec = check_codec(config)
         DaemonState.from_config(config, modulo=int(codec.sample_modulus))  # what the daemon builds from it
         check_interface(config)
         print(json.dumps(config.to_dict(), indent=2))
@@ -91,9 +93,7 @@ def _do_run(args: argparse.Namespace) -> int:
     faulthandler.enable()  # a watchdog SIGABRT (or a crash) leaves every thread's traceback on stderr
     from hexapose.daemon.run import Daemon
 
-    # The same DBC check as --check: a DBC for another machine or profile is one error line and
-    # exit 1 before the bus opens, not a daemon that runs and never completes a set.
-    daemon = Daemon(config, codec=check_codec(config))
+    daemon = Daemon(config, codec=codec)
     daemon.run(duration=args.duration)
     logging.getLogger("hexapose.daemon").info("stopped (%s): %s", daemon.stop_reason or "end", daemon.one_line())
     return 0
