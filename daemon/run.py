@@ -695,7 +695,7 @@ class Daemon:
             self.recorder.start()
             self._check_recording(starting=True)
         if self.serve_status:
-            from .status import StatusServer
+            from .status_server import StatusServer
 
             self._status_server = StatusServer(self.config.status.socket, self.status_document)
             self._status_server.start()

@@ -9,9 +9,11 @@ needs the error tree (``hexapose status``) does not import numpy.
 from __future__ import annotations
 
 import importlib
-from typing import TYPE_CHECKING, Any
 
+TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing: `hexapose status` is kept light
 if TYPE_CHECKING:
+    from typing import Any
+
     from .errors import ConfigError, GeometryError, HexaposeError, MeasurementError
     from .geometry import Geometry, Leg, PassiveLeg, SensorModel, Workspace, example_names, example_path
     from .ik import inverse_kinematics, inverse_kinematics_batch, leg_direction

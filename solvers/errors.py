@@ -8,7 +8,9 @@ for bad input and broken environments.
 
 from __future__ import annotations
 
-from pathlib import Path
+TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing: `hexapose status` is kept light
+if TYPE_CHECKING:  # annotations only: `hexapose status` imports this module and should not pay for pathlib
+    from pathlib import Path
 
 
 class HexaposeError(Exception):

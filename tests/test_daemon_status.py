@@ -14,7 +14,8 @@ import pytest
 
 from hexapose.daemon import cli
 from hexapose.daemon.cli.status import EXIT_BAD_REPLY, EXIT_INVALID, EXIT_NOT_RUNNING, EXIT_VALID, format_status
-from hexapose.daemon.status import NotRunning, StatusError, StatusServer, query
+from hexapose.daemon.status import NotRunning, query
+from hexapose.daemon.status_server import StatusError, StatusServer
 
 
 def doc(valid: bool) -> dict[str, Any]:
@@ -192,3 +193,20 @@ def test_non_finite_numbers_are_sent_as_null(sock_path: Path) -> None:
     finally:
         server.close()
     assert got["diagnostics"]["latency_ms"] == {"n": 1, "p50": None, "p99": None, "max": 1.0, "max_ever": 1.0}
+
+
+def test_status_command_imports_nothing_heavy(tmp_path: Path) -> None:
+    # `hexapose status` is polled by scripts and `--watch`: it pays the interpreter's start-up,
+    # argparse, json and socket, not numpy, the daemon, logging, threading or typing.
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from hexapose.daemon.cli import main\n"
+        f"rc = main(['status', '--socket', {str(tmp_path / 'none.sock')!r}])\n"
+        "heavy = ('numpy', 'typing', 'logging', 'threading', 'pathlib', 'hexapose.daemon.run', 'hexapose.dbc', 'hexapose.replay')\n"
+        "print(rc, [m for m in heavy if m in sys.modules])\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.stdout.split("\n")[0] == f"{EXIT_NOT_RUNNING} []", (r.stdout, r.stderr)

@@ -18,11 +18,14 @@ import argparse
 import importlib
 import os
 import sys
-from typing import Any, NoReturn, Sequence
 
 from hexapose.solvers.errors import HexaposeError
 
 from .exitcodes import EXIT_ERROR, EXIT_INTERRUPTED
+
+TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing: `hexapose status` is kept light
+if TYPE_CHECKING:
+    from typing import Any, NoReturn, Sequence
 
 # (module, command name).  Add one line per subcommand; keep the list sorted by command.
 COMMANDS: list[tuple[str, str]] = [

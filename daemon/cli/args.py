@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import math
-from typing import Callable
+TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing: `hexapose status` is kept light
+if TYPE_CHECKING:
+    from typing import Callable
 
 
 def _number(kind: type, low: float | None, strict: bool, what: str) -> Callable[[str], float | int]:

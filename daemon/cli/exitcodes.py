@@ -8,7 +8,7 @@ every other expected failure, never a code a command uses for a result.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections import namedtuple
 
 EXIT_OK = 0
 EXIT_ERROR = 1
@@ -19,11 +19,10 @@ EXIT_OVER_BUDGET = 5
 EXIT_INTERRUPTED = 130
 
 
-class ExitCode(NamedTuple):
-    code: int
-    name: str
-    commands: str
-    meaning: str
+# A collections.namedtuple, not typing.NamedTuple: `hexapose status` imports this table and
+# should not pay for importing typing.
+ExitCode = namedtuple("ExitCode", ["code", "name", "commands", "meaning"])
+"""One exit code: its number, constant name, the commands that use it, what it means."""
 
 
 TABLE: tuple[ExitCode, ...] = (

@@ -18,7 +18,6 @@ import json
 import math
 import sys
 import time
-from typing import Any
 
 from hexapose.daemon.status import NotRunning, default_socket_path, query
 
@@ -27,6 +26,10 @@ from .exitcodes import EXIT_OK as EXIT_VALID
 from .exitcodes import EXIT_STATUS_BAD_REPLY as EXIT_BAD_REPLY
 from .exitcodes import EXIT_STATUS_INVALID as EXIT_INVALID
 from .exitcodes import EXIT_STATUS_NOT_RUNNING as EXIT_NOT_RUNNING
+
+TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing: `hexapose status` is kept light
+if TYPE_CHECKING:
+    from typing import Any
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
