@@ -595,6 +595,130 @@ def decode_frames_block(buf: Any) -> dict[str, np.ndarray]:
     }
 
 
+# Many blocks at once.  A reader of a whole log meets one block per topic per chunk;
+# decode_frames_block's dozen numpy calls per block cost more than the frames in it.
+# The readers instead check each block's shape in plain Python (seq_block_count:
+# a few integer reads), copy its bytes into one buffer, and decode every block of
+# the topic together (decode_seq_blocks, decode_frames_blocks): one gather per
+# column, whatever the number of blocks.  The element positions follow from the
+# counts alone (XCDR1: each sequence length 4-aligned, its elements aligned to
+# their size, relative to the body after the 4-byte header).
+
+_U32 = struct.Struct("<I")
+
+
+def seq_block_count(buf: Any, itemsizes: tuple[int, ...], head: int = 0, per_element: tuple[int, ...] | None = None) -> int | None:
+    """The element count n of a CDR message made of `head` bytes of scalars followed by
+    sequences of `itemsizes`-byte elements, sequence i holding n * per_element[i]
+    elements (per_element None: all n), or None when `buf` is not exactly that
+    (cut short, another count, not little-endian CDR): its own decoder then says why.
+
+    For CanFrames: head 1 (data_width), per_element (1, 1, 1, 1, data_width)."""
+    size = len(buf)
+    if size < 8 + head or buf[0] != 0 or buf[1] != 1:
+        return None
+    rel = head
+    n = -1
+    for j, s in enumerate(itemsizes):
+        rel += -rel % 4
+        if 8 + rel > size:
+            return None
+        (count,) = _U32.unpack_from(buf, 4 + rel)
+        rel += 4
+        if n < 0:
+            n = count
+            if per_element is not None and per_element[0] != 1:
+                return None
+        elif count != n * (per_element[j] if per_element is not None else 1):
+            return None
+        if count:
+            rel += -rel % s
+        rel += count * s
+    return n if 4 + rel <= size else None
+
+
+def seq_offsets(starts: np.ndarray, counts: np.ndarray, itemsizes: tuple[int, ...], head: int = 0, per_element: np.ndarray | None = None) -> list[np.ndarray]:
+    """Byte offset of the first element of each sequence of each message (see
+    :func:`seq_block_count`) starting at `starts` with `counts` elements: one (B,)
+    array per sequence.  per_element: (B, len(itemsizes)) multipliers of the counts."""
+    starts = np.asarray(starts, np.int64)
+    counts = np.asarray(counts, np.int64)
+    rel = np.full(len(starts), head, np.int64)
+    out = []
+    for j, s in enumerate(itemsizes):
+        c = counts if per_element is None else counts * per_element[:, j]
+        rel = rel + (-rel % 4) + 4
+        if s > 1:
+            rel = np.where(c > 0, rel + (-rel % s), rel)
+        out.append(starts + 4 + rel)
+        rel = rel + c * s
+    return out
+
+
+def gather_column(buf: Any, first: np.ndarray, counts: np.ndarray, dtype: str) -> np.ndarray:
+    """The elements of one sequence of many messages, concatenated: message b's `counts[b]`
+    elements of `dtype` start at byte `first[b]` of `buf` (unaligned is fine)."""
+    dt = np.dtype(dtype)
+    total = int(counts.sum())
+    if not total:
+        return np.zeros(0, dt)
+    s = dt.itemsize
+    before = np.cumsum(counts) - counts
+    pos = np.repeat(np.asarray(first, np.int64) - s * before, counts) + s * np.arange(total, dtype=np.int64)
+    if s == 1:
+        return np.frombuffer(buf, dt)[pos]
+    view = np.ndarray((len(buf) - s + 1,), dtype=dt, buffer=buf, offset=0, strides=(1,))  # element i = bytes i .. i+s-1
+    return view[pos]
+
+
+def decode_seq_blocks(buf: Any, starts: np.ndarray, counts: np.ndarray, columns: tuple[tuple[str, str], ...]) -> dict[str, np.ndarray]:
+    """Columns (name -> concatenated elements) of many messages of sequences `columns`
+    (name, element dtype), each of `counts[b]` elements, the messages at byte `starts`
+    of `buf`, each checked with :func:`seq_block_count`."""
+    counts = np.asarray(counts, np.int64)
+    firsts = seq_offsets(starts, counts, tuple(np.dtype(dt).itemsize for _, dt in columns))
+    return {name: gather_column(buf, first, counts, dt) for (name, dt), first in zip(columns, firsts)}
+
+
+_FRAME_SIZES = (8, 4, 1, 1, 1)
+
+
+def frames_block_shape(buf: Any) -> tuple[int, int] | None:
+    """(data_width, frame count) of a well-formed CanFrames message, None when it is not
+    (:func:`decode_frames_block` then says why)."""
+    if len(buf) < 5:
+        return None
+    width = buf[4]
+    n = seq_block_count(buf, _FRAME_SIZES, 1, (1, 1, 1, 1, width))
+    return None if n is None else (width, n)
+
+
+def decode_frames_blocks(buf: Any, starts: np.ndarray, widths: np.ndarray, counts: np.ndarray) -> dict[str, np.ndarray]:
+    """The columns of many CanFrames messages of `buf` (at byte `starts`, each of
+    :func:`frames_block_shape` (widths[b], counts[b])), concatenated in the order given:
+    what :func:`decode_frames_block` gives for each, with data (N, max(widths)) zero past
+    a block's width."""
+    counts = np.asarray(counts, np.int64)
+    widths = np.asarray(widths, np.int64)
+    mult = np.ones((len(counts), len(_FRAME_SIZES)), np.int64)
+    mult[:, 4] = widths
+    t, fid, flags, dlc, planes = seq_offsets(starts, counts, _FRAME_SIZES, 1, mult)
+    width = int(widths.max()) if len(widths) else 8
+    raw = np.frombuffer(buf, np.uint8)
+    parts = []
+    for p, w, n in zip(planes.tolist(), widths.tolist(), counts.tolist()):
+        if n:
+            block = raw[p : p + w * n].reshape(w, n).T  # byte planes -> (n, w), copied by the concatenation
+            parts.append(block if w == width else np.pad(block, ((0, 0), (0, width - w))))
+    return {
+        "t_ns": gather_column(buf, t, counts, "<u8").astype(np.int64),
+        "id": gather_column(buf, fid, counts, "<u4").astype(np.int64),
+        "flags": gather_column(buf, flags, counts, "u1"),
+        "dlc": gather_column(buf, dlc, counts, "u1").astype(np.int64),
+        "data": np.concatenate(parts) if parts else np.zeros((0, width), np.uint8),
+    }
+
+
 #: Columns of a Ticks message: name, CDR element type.
 TICK_COLUMNS: tuple[tuple[str, str], ...] = (
     ("t_ns", "<u8"), ("tick", "<u4"), ("sample", "<i4"), ("status_code", "u1"), ("flags", "u1"),

@@ -241,7 +241,7 @@ class FrameReader:
         ch = log.scan.channels.get(self.cid) if self.cid is not None else None
         meta = ch.metadata if ch is not None else {}
         self.compact = ch is not None and fmt.is_compact(ch, log.scan.schemas.get(ch.schema_id))
-        self._blocks: list[Frames] = []
+        self._blocks = BlockBuffer(fmt.frames_block_shape)
         self.path = log.path
         fixed = meta.get(fmt.LAYOUT_KEY) == fmt.LAYOUT
         self.rsize = int(meta.get("record_size", "0") or 0)
@@ -257,7 +257,7 @@ class FrameReader:
         assert self.cid is not None  # self.chunks is empty without the topic
         idx = c.index[self.cid]
         if self.compact:
-            self._blocks.extend(compact_frames(data, idx, f"{self.path}: chunk at {c.start}"))
+            self._blocks.take(data, idx, lambda t, body: _frames_block_error(f"{self.path}: chunk at {c.start}", t, body))
             return
         n = len(idx)
         slow = np.arange(n)
@@ -284,8 +284,12 @@ class FrameReader:
     def result(self) -> Frames:
         """All frames taken, in time order (equal times in file order)."""
         if self.compact:
-            blocks, self._blocks = self._blocks, []
-            return Frames.concat(blocks) if blocks else Frames.empty()
+            blocks, self._blocks = self._blocks, BlockBuffer(fmt.frames_block_shape)
+            if not blocks.starts:
+                return Frames.empty()
+            buf, starts, shapes = blocks.arrays()
+            f = frames_of_block(fmt.decode_frames_blocks(buf, starts, shapes[:, 0], shapes[:, 1]))
+            return Frames.concat([f])  # time order (stable: equal times keep the blocks' order), as concatenating block by block
         parts: list[Frames] = []
         seqs: list[np.ndarray] = []
         if self._gathered:
@@ -328,16 +332,43 @@ def frames_of_block(cols: dict[str, np.ndarray]) -> Frames:
     return Frames(cols["t_ns"], cols["id"], (fl & fmt.F_EXTENDED) != 0, (fl & fmt.F_FD) != 0, (fl & fmt.F_BRS) != 0, (fl & fmt.F_ERROR) != 0, remote, dlc, data)
 
 
-def compact_frames(data: Any, idx: np.ndarray, where: str) -> list[Frames]:
-    """The frames of every CanFrames message of one chunk (LogError naming the chunk on a malformed one)."""
-    out = []
-    for t, body in message_bodies(data, idx):
-        try:
-            cols = fmt.decode_frames_block(body)
-        except ValueError as exc:
-            raise LogError(f"{where}: malformed frame block at {t} ns: {exc}") from exc
-        out.append(frames_of_block(cols))
-    return out
+class BlockBuffer:
+    """The compact blocks of one topic, gathered for one decode of them all.
+
+    ``take`` checks each block's shape in plain Python (`shape_of`: a few integer
+    reads, None for a malformed block), raises at once for a malformed one (the
+    error `bad(log_time, body)` gives, as decoding it there would) and copies the
+    block into one buffer; ``arrays`` gives (buffer, block starts, shapes).
+    """
+
+    def __init__(self, shape_of: Callable[[Any], Any]):
+        self.shape_of = shape_of
+        self.buf = bytearray()
+        self.starts: list[int] = []
+        self.shapes: list[Any] = []
+
+    def take(self, data: Any, idx: np.ndarray, bad: Callable[[int, memoryview], Exception]) -> None:
+        shape_of, buf = self.shape_of, self.buf
+        for t, body in message_bodies(data, idx):
+            shape = shape_of(body)
+            if shape is None:
+                raise bad(t, body)
+            self.starts.append(len(buf))
+            self.shapes.append(shape)
+            buf += body
+
+    def arrays(self) -> tuple[bytes | bytearray, np.ndarray, np.ndarray]:
+        return self.buf, np.asarray(self.starts, np.int64), np.asarray(self.shapes, np.int64)
+
+
+def _frames_block_error(where: str, t: int, body: Any) -> Exception:
+    """The LogError for a CanFrames block that :func:`hexapose.replay.format.frames_block_shape` refused."""
+    try:
+        fmt.decode_frames_block(body)
+    except ValueError as exc:
+        return LogError(f"{where}: malformed frame block at {t} ns: {exc}")
+    # the shape check is stricter than the decoder (never for a block the recorder wrote)
+    return LogError(f"{where}: malformed frame block at {t} ns: {fmt.CAN_FRAMES_NAME}: arrays not where CDR puts them")
 
 
 class Log:

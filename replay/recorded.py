@@ -30,7 +30,7 @@ from typing import Any, Callable, TypeGuard
 import numpy as np
 
 from . import format as fmt
-from .logread import u64_at
+from .logread import BlockBuffer, u64_at
 
 _RECORD_RE = re.compile(
     rb'\{"timestamp":\{"sec":\d++,"nsec":\d++\},"tick":-?\d++,"sample":(-?\d++|null),'
@@ -151,7 +151,7 @@ class SolveReader:
         want = {self.cid, self.tf_cid} - {None}
         self.chunks = [c for c in log.scan.chunks if any(c.index.get(k) is not None for k in want)]
         self.path = log.path
-        self._ticks: list[dict[str, np.ndarray]] = []
+        self._ticks = BlockBuffer(_tick_count)
         self._tf: list[tuple[int, list[float]]] = []
         self.m_times: list[int] = []  # records cut out by the pattern: log time, groups
         self.m_groups: list[tuple[Any, ...]] = []
@@ -195,11 +195,7 @@ class SolveReader:
 
         idx = c.index.get(self.cid)
         if idx is not None:
-            for t, body in message_bodies(data, idx):
-                try:
-                    self._ticks.append(fmt.decode_ticks_block(body))
-                except ValueError as exc:
-                    raise LogError(f"{self.path}: chunk at {c.start}: malformed tick block at {t} ns: {exc}") from exc
+            self._ticks.take(data, idx, lambda t, body: _tick_block_error(f"{self.path}: chunk at {c.start}", t, body))
         idx = c.index.get(self.tf_cid) if self.tf_cid is not None else None
         if idx is not None:
             for t, body in message_bodies(data, idx):
@@ -213,17 +209,32 @@ class SolveReader:
     def result(self) -> RecordedSolves:
         """The fresh solves taken, in log-time order (equal times in file order)."""
         if self.compact:
-            return _compact_columns(self._ticks, self._tf)
+            ticks, self._ticks = self._ticks, BlockBuffer(_tick_count)
+            buf, starts, counts = ticks.arrays()
+            return _compact_columns(fmt.decode_seq_blocks(buf, starts, counts, fmt.TICK_COLUMNS), self._tf)
         return _columns(self.m_times, self.m_groups, self.j_rows, self.j_seq)
 
 
-def _compact_columns(blocks: list[dict[str, np.ndarray]], tf: list[tuple[int, list[float]]]) -> RecordedSolves:
-    """The fresh solves of compact Ticks blocks.  A solve's pose is known where the block's
-    FrameTransform was written at its tick (the newest valid pose of each block)."""
-    if blocks:
-        cols = {k: np.concatenate([b[k] for b in blocks]) for k, _ in fmt.TICK_COLUMNS}
-    else:
-        cols = {k: np.zeros(0, dt) for k, dt in fmt.TICK_COLUMNS}
+def _tick_count(body: Any) -> int | None:
+    """Ticks in a well-formed Ticks block (the columns of :data:`hexapose.replay.format.TICK_COLUMNS`), None otherwise."""
+    return fmt.seq_block_count(body, tuple(np.dtype(dt).itemsize for _, dt in fmt.TICK_COLUMNS))
+
+
+def _tick_block_error(where: str, t: int, body: Any) -> Exception:
+    """The LogError for a Ticks block that :func:`_tick_count` refused (the decoder's reason)."""
+    from .scan import LogError
+
+    try:
+        fmt.decode_ticks_block(body)
+    except ValueError as exc:
+        return LogError(f"{where}: malformed tick block at {t} ns: {exc}")
+    # the shape check is stricter than the decoder (never for a block the recorder wrote)
+    return LogError(f"{where}: malformed tick block at {t} ns: {fmt.TICKS_NAME}: arrays not where CDR puts them")
+
+
+def _compact_columns(cols: dict[str, np.ndarray], tf: list[tuple[int, list[float]]]) -> RecordedSolves:
+    """The fresh solves of the columns of all compact Ticks blocks.  A solve's pose is known where
+    the block's FrameTransform was written at its tick (the newest valid pose of each block)."""
     fl = cols["flags"]
     keep = np.flatnonzero(((fl & fmt.T_FRESH) != 0) & ((fl & fmt.T_SOLVED) != 0))
     t_ns = cols["t_ns"][keep].astype(np.int64)
@@ -233,8 +244,8 @@ def _compact_columns(blocks: list[dict[str, np.ndarray]], tf: list[tuple[int, li
     lat = cols["latency_ns"][keep].astype(np.int64)
     has_lat = lat != fmt.NO_I64
     set_ns = np.where(has_lat, t_ns - np.where(has_lat, lat, 0), -1)
-    status = [fmt.STATUS_NAMES.get(int(x), str(int(x))) for x in cols["solver_status"][keep].tolist()]
-    method = [fmt.METHOD_NAMES.get(int(x)) for x in cols["method"][keep].tolist()]
+    status = _code_names(cols["solver_status"][keep], fmt.STATUS_NAMES, True)
+    method = _code_names(cols["method"][keep], fmt.METHOD_NAMES, False)
     n = len(keep)
     P, Q = np.full((n, 3), np.nan), np.full((n, 4), np.nan)
     has_pose = np.zeros(n, bool)
@@ -247,6 +258,14 @@ def _compact_columns(blocks: list[dict[str, np.ndarray]], tf: list[tuple[int, li
         Q[pos[hit]] = vals[hit, 3:]
         has_pose[pos[hit]] = True
     return RecordedSolves(t_ns, sample, (sample >= 0) & has_lat, status, method, P, Q, has_pose, set_ns=set_ns)  # type: ignore[arg-type]
+
+
+def _code_names(codes: np.ndarray, table: dict[int, str], as_text: bool) -> list[Any]:
+    """table[code] of each code (not in the table: the code as text when as_text, else None),
+    one lookup per distinct code."""
+    u, inv = np.unique(np.asarray(codes, np.int64), return_inverse=True)
+    names = np.array([table.get(c, str(c) if as_text else None) for c in u.tolist()], dtype=object)
+    return names[inv.ravel()].tolist()  # type: ignore[no-any-return]
 
 
 def _columns(m_times: list[int], m_groups: list[tuple[Any, ...]], j_rows: list[tuple[int, dict[str, Any]]], j_seq: list[int]) -> RecordedSolves:
