@@ -313,7 +313,10 @@ class FrameReader:
 def message_bodies(data: Any, idx: np.ndarray) -> Iterator[tuple[int, memoryview]]:
     """(log_time, message data) of each (log_time, offset) row of a message index, in index order."""
     mv = memoryview(data)
-    if not len(idx):
+    if len(idx) <= 8:  # a compact topic has a block or two per chunk: plain integers beat array set-up
+        from_bytes = int.from_bytes
+        for t, off in idx.tolist():
+            yield t, mv[off + _MSG_BODY : off + 9 + from_bytes(mv[off + 1 : off + 9], "little")]
         return
     offs = idx[:, 1].astype(np.int64)
     lens = u64_at(data, offs + 1).astype(np.int64)

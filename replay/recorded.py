@@ -30,7 +30,8 @@ from typing import Any, Callable, TypeGuard
 import numpy as np
 
 from . import format as fmt
-from .logread import BlockBuffer, u64_at
+from .logread import BlockBuffer, message_bodies, u64_at
+from .scan import LogError
 
 _RECORD_RE = re.compile(
     rb'\{"timestamp":\{"sec":\d++,"nsec":\d++\},"tick":-?\d++,"sample":(-?\d++|null),'
@@ -41,6 +42,14 @@ _RECORD_RE = re.compile(
 )
 """The daemon's solution record up to the solver's pose (possessive quantifiers: nothing to backtrack into).
 Groups: sample, fresh, solution status, solution method, position, quaternion (None: no pose)."""
+
+_NUM = rb"(-?(?:0|[1-9][0-9]*+)(?:\.[0-9]++)?(?:[eE][-+]?[0-9]++)?)"  # a JSON number (json.loads reads the same value)
+_TF_RE = re.compile(
+    rb'\{"timestamp":\{"sec":[0-9]++,"nsec":[0-9]++\},"parent_frame_id":"' + fmt.PARENT_FRAME.encode() + rb'","child_frame_id":"' + fmt.CHILD_FRAME.encode() + rb'",'
+    rb'"translation":\{"x":' + _NUM + rb',"y":' + _NUM + rb',"z":' + _NUM + rb'\},"rotation":\{"x":' + _NUM + rb',"y":' + _NUM + rb',"z":' + _NUM + rb',"w":' + _NUM + rb"\}\}"
+)
+"""The FrameTransform :func:`hexapose.replay.format.encode_tf` writes; groups: translation x, y, z,
+rotation x, y, z, w.  Anything else (another writer, a non-finite value) goes through ``json.loads``."""
 
 _GROUPS: Callable[[re.Match[bytes]], tuple[Any, ...]] = re.Match.groups
 
@@ -190,15 +199,18 @@ class SolveReader:
                 self.j_rows.append((t, rec))
 
     def _take_compact(self, c: Any, data: Any) -> None:
-        from .logread import message_bodies
-        from .scan import LogError
-
         idx = c.index.get(self.cid)
         if idx is not None:
             self._ticks.take(data, idx, lambda t, body: _tick_block_error(f"{self.path}: chunk at {c.start}", t, body))
         idx = c.index.get(self.tf_cid) if self.tf_cid is not None else None
         if idx is not None:
+            match = _TF_RE.fullmatch
             for t, body in message_bodies(data, idx):
+                m = match(body)
+                if m is not None:  # the recorder's own FrameTransform (format.encode_tf): the seven numbers as json would read them
+                    tx, ty, tz, qx, qy, qz, qw = map(float, m.groups())
+                    self._tf.append((t, [tx, ty, tz, qw, qx, qy, qz]))
+                    continue
                 try:
                     r = json.loads(body.tobytes())
                     tr, ro = r["translation"], r["rotation"]
@@ -215,15 +227,16 @@ class SolveReader:
         return _columns(self.m_times, self.m_groups, self.j_rows, self.j_seq)
 
 
+_TICK_SIZES = tuple(np.dtype(dt).itemsize for _, dt in fmt.TICK_COLUMNS)
+
+
 def _tick_count(body: Any) -> int | None:
     """Ticks in a well-formed Ticks block (the columns of :data:`hexapose.replay.format.TICK_COLUMNS`), None otherwise."""
-    return fmt.seq_block_count(body, tuple(np.dtype(dt).itemsize for _, dt in fmt.TICK_COLUMNS))
+    return fmt.seq_block_count(body, _TICK_SIZES)
 
 
 def _tick_block_error(where: str, t: int, body: Any) -> Exception:
     """The LogError for a Ticks block that :func:`_tick_count` refused (the decoder's reason)."""
-    from .scan import LogError
-
     try:
         fmt.decode_ticks_block(body)
     except ValueError as exc:
