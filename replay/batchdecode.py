@@ -90,10 +90,13 @@ def decode_frames(codec: Any, frames: Frames) -> Decoded:
         if not len(sel):
             continue
         data = frames.data[sel, : lay.length]
+        planes = np.ascontiguousarray(data.T)  # byte k of every frame contiguous: the CRC walks the bytes
         crc = np.full(len(sel), lay.crc_init, np.uint8)
+        step = np.empty_like(crc)
         for k in range(1, lay.length):
-            crc = table[crc ^ data[:, k]]
-        crc_bad = (crc ^ 0xFF) != data[:, 0]
+            np.bitwise_xor(crc, planes[k], out=step)
+            np.take(table, step, out=crc)
+        crc_bad = (crc ^ 0xFF) != planes[0]
         reject_at(sel[crc_bad], "crc")
         sel = sel[~crc_bad]
         data = data[~crc_bad]

@@ -128,3 +128,94 @@ def test_one_pass_buffers_hold_each_chunks_records(tmp_path: Path) -> None:
         want = [log.scan.chunk_data(c) for c in chunks]
     assert [c for c, _ in got] == chunks
     assert [d for _, d in got] == want
+
+
+def _blocks(log: Log, topic: str) -> list[bytes]:
+    return [bytes(d) for _, _, d in iter_chunk_messages(log.scan, {log.channel_id(topic)})]
+
+
+def _frames_decodes(body: bytes) -> bool:
+    try:
+        fmt.decode_frames_block(body)
+    except ValueError:
+        return False
+    return True
+
+
+def test_many_blocks_decode_as_each_block_alone(tmp_path: Path) -> None:
+    """decode_frames_blocks (one gather per column over many blocks, both data widths) gives
+    exactly the columns of decode_frames_block block by block, concatenated."""
+    rec = Recorder(tmp_path, fsync=False, fd=True, chunk_seconds=0.01).start()
+    for m, t in _odd_frames(2000, seed=21):
+        rec.frame_in(m, t)
+    rec.close()
+    with Log(rec.files[0]) as log:
+        bodies = _blocks(log, fmt.TOPIC_RX)
+    shapes = [fmt.frames_block_shape(b) for b in bodies]
+    assert len(bodies) > 3 and None not in shapes and {w for w, _ in shapes} == {8, 64}  # type: ignore[misc]
+    one = [fmt.decode_frames_block(b) for b in bodies]
+    assert [(c["data"].shape[1], len(c["t_ns"])) for c in one] == shapes
+    starts = np.cumsum([0] + [len(b) for b in bodies[:-1]])
+    got = fmt.decode_frames_blocks(b"".join(bodies), starts, np.array([w for w, _ in shapes]), np.array([n for _, n in shapes]))  # type: ignore[misc]
+    for k in ("t_ns", "id", "flags", "dlc"):
+        want = np.concatenate([c[k] for c in one])
+        assert got[k].dtype == want.dtype and np.array_equal(got[k], want), k
+    want = np.concatenate([np.pad(c["data"], ((0, 0), (0, 64 - c["data"].shape[1]))) for c in one])
+    assert np.array_equal(got["data"], want)
+
+
+def test_block_shape_check_accepts_exactly_what_the_decoder_accepts(tmp_path: Path) -> None:
+    """frames_block_shape refuses a block exactly when decode_frames_block raises: every cut of a
+    real block, and blocks with a count, the header or the width changed."""
+    rec = Recorder(tmp_path, fsync=False, fd=True, chunk_seconds=0.01).start()
+    for m, t in _odd_frames(300, seed=22):
+        rec.frame_in(m, t)
+    rec.close()
+    with Log(rec.files[0]) as log:
+        bodies = _blocks(log, fmt.TOPIC_RX)
+    rng = np.random.default_rng(0)
+    tried = refused = 0
+    for body in bodies[:3]:
+        variants = [body[:n] for n in range(len(body) + 1)] + [body + b"\0" * 3]
+        for _ in range(300):
+            b = bytearray(body)
+            pos = int(rng.choice([0, 1, 4, 8, 9, 10, 11, int(rng.integers(0, len(b)))]))
+            b[pos] = int(rng.integers(0, 256))
+            variants.append(bytes(b))
+        for v in variants:
+            ok = fmt.frames_block_shape(v) is not None
+            assert ok == _frames_decodes(v), (len(v), v[:16].hex())
+            tried += 1
+            refused += not ok
+    assert refused > 100 and tried - refused > 20
+
+
+def test_a_malformed_block_is_named_as_the_decoder_says(tmp_path: Path) -> None:
+    """A CanFrames block cut short (another writer: the chunk's CRC is right) fails the read
+    with one LogError naming the file, the chunk, the block's time and the decoder's reason."""
+    from mcap.writer import Writer
+
+    from hexapose.replay.scan import LogError
+
+    rec = Recorder(tmp_path, fsync=False).start()
+    for m, t in _odd_frames(50, seed=23):
+        rec.frame_in(m, t)
+    rec.close()
+    with Log(rec.files[0]) as log:
+        good = _blocks(log, fmt.TOPIC_RX)[0]
+    cut = good[: len(good) - 5]
+    with pytest.raises(ValueError) as exc:
+        fmt.decode_frames_block(cut)
+    path = tmp_path / "other.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema(fmt.CAN_FRAMES_NAME, "ros2msg", fmt.CAN_FRAMES_MSG.encode())
+        cid = w.register_channel(fmt.TOPIC_RX, "cdr", sid)
+        w.add_message(cid, 1_000, good, 1_000)
+        w.add_message(cid, 2_000, cut, 2_000)
+        w.finish()
+    with Log(path) as log, pytest.raises(LogError) as err:
+        log.frames()
+    msg = str(err.value)
+    assert msg.startswith(f"{path}: chunk at ") and msg.endswith(f": malformed frame block at 2000 ns: {exc.value}")

@@ -181,3 +181,50 @@ def test_compact_ticks_give_the_same_solves(tmp_path: Path) -> None:
     k = np.flatnonzero(got.has_pose)
     assert 9 <= len(k) <= 11
     assert np.array_equal(got.position[k], ref.position[k]) and np.array_equal(got.quaternion[k], ref.quaternion[k])
+
+
+def test_compact_ticks_take_the_gather_path_and_equal_the_block_decoder(tmp_path: Path) -> None:
+    """Every Ticks block the recorder writes passes the shape check (so the columns are gathered
+    for all blocks at once), and the gathered columns equal decode_ticks_block's, block by block."""
+    from hexapose.replay.logread import message_bodies
+
+    path, _, _ = make_log(tmp_path, seconds=0.6, rate=500, seed=6, chunk_seconds=0.05)
+    with Log(path) as log:
+        cid = log.channel_id(fmt.TOPIC_SOLUTION)
+        bodies = [bytes(b) for c in log.scan.chunks if cid in c.index for _, b in message_bodies(log.scan.chunk_data(c), c.index[cid])]
+    counts = [R._tick_count(b) for b in bodies]
+    assert len(bodies) > 3 and None not in counts
+    one = [fmt.decode_ticks_block(b) for b in bodies]
+    assert counts == [len(c["t_ns"]) for c in one]
+    starts = np.cumsum([0] + [len(b) for b in bodies[:-1]])
+    got = fmt.decode_seq_blocks(b"".join(bodies), starts, np.array(counts), fmt.TICK_COLUMNS)
+    for k, _ in fmt.TICK_COLUMNS:
+        want = np.concatenate([c[k] for c in one])
+        assert got[k].dtype == want.dtype and np.array_equal(got[k], want), k
+    for n in range(len(bodies[0])):  # every cut: refused exactly when the decoder raises
+        try:
+            fmt.decode_ticks_block(bodies[0][:n])
+            decodes = True
+        except ValueError:
+            decodes = False
+        assert (R._tick_count(bodies[0][:n]) is not None) == decodes, n
+
+
+def test_recorders_frame_transforms_take_the_pattern(tmp_path: Path) -> None:
+    """The FrameTransform pattern reads the seven numbers json.loads reads (signs of zero and
+    subnormals included) and leaves a non-finite one to json.loads."""
+    import json
+
+    rng = np.random.default_rng(1)
+    for i in range(3000):
+        v = rng.normal(size=7) * 10.0 ** rng.integers(-30, 30, 7)
+        if i % 5 == 0:
+            v[rng.integers(7)] = rng.choice([0.0, -0.0, 1.0, 1e16, 5e-324, 123456789.0])
+        b = fmt.encode_tf(1_700_000_000_123_456_789 + i, v[:3], v[3:])
+        m = R._TF_RE.fullmatch(b)
+        assert m is not None, b
+        r = json.loads(b)
+        want = [r["translation"][k] for k in "xyz"] + [r["rotation"][k] for k in "xyzw"]
+        got = [float(x) for x in m.groups()]
+        assert got == want and np.array_equal(np.signbit(got), np.signbit(want)), b
+    assert R._TF_RE.fullmatch(fmt.encode_tf(1, [math.nan, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])) is None
