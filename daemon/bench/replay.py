@@ -13,7 +13,8 @@ Figures:
 - log size at 1 kHz CAN FD (GB per hour): a synthetic daemon-like log (input
   frames, the pose and status frames sent each tick, the tick decisions, 20 s;
   ``--quick``: 1 s) in the compact encoding and in the JSON one, file bytes
-  per second of log x 3600; and ``replay solve`` speed on the compact one.
+  per second of log x 3600; and ``replay solve`` speed on the compact one (and without
+  the time of solve_batch).
 - recover: a cut-off frames-only log (1,000,000 frames, ~30 MB; ``--quick``:
   20,000) rewritten into an indexed file, MB of input per second.
 """
@@ -122,8 +123,9 @@ def run(quick: bool) -> list[dict[str, Any]]:
     out.append({"name": "log size, 1 kHz CAN FD, JSON encoding (GB per hour)", "unit": "GB/h", "median": fdj["gb_per_hour"], "p99": fdj["gb_per_hour"], "n": 1, "note": "the same run in the JSON encoding of hexapose <= 0.1"})
     out.append({
         "name": "replay solve, 1 kHz CAN FD compact log (x real time)", "unit": "x", "median": float(np.median(fd["speed"])), "p99": float(np.min(fd["speed"])), "n": len(fd["speed"]),
-        "target": ">= 200", "note": f"{seconds:g} s log, {fd['sets']} poses",
+        "target": ">= 200", "note": f"{seconds:g} s log, {fd['sets']} poses; solve_batch takes {100 * float(np.median(fd['share'])):.0f} % of the time (p99 column: slowest run)",
     })
+    out.append({"name": "replay solve without the solver, 1 kHz CAN FD compact log (x real time)", "unit": "x", "median": float(np.median(fd["without"])), "p99": float(np.min(fd["without"])), "n": len(fd["without"])})
     rr = _recover_speed(20_000 if quick else 1_000_000)
     out.append({
         "name": "recover (MB/s of input)", "unit": "MB/s", "median": float(np.median(rr["mb_s"])), "p99": float(np.min(rr["mb_s"])), "n": len(rr["mb_s"]),
