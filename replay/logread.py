@@ -1,10 +1,11 @@
 """Reading hexapose logs back: frames as numpy arrays, JSON topics, attachments.
 
 :class:`Log` wraps a :class:`~hexapose.replay.scan.Scan` (finished or cut-off
-files alike).  Raw CAN frames in the fixed layout (see
-:mod:`hexapose.replay.format`) are parsed a whole chunk at a time with numpy;
-records that do not match the layout (another writer, an oversized payload)
-fall back to ``json.loads`` one by one.
+files alike).  Compact CanFrames blocks are checked and copied chunk by chunk
+and decoded all together (:class:`BlockBuffer`).  Raw CAN frames in the fixed
+JSON layout (see :mod:`hexapose.replay.format`) are parsed a whole chunk at a
+time with numpy; records that do not match the layout (another writer, an
+oversized payload) fall back to ``json.loads`` one by one.
 """
 
 from __future__ import annotations

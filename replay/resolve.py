@@ -3,7 +3,12 @@
 0. One pass over the chunks (:meth:`hexapose.replay.scan.Scan.buffers`, each
    decompressed once into a reused buffer) feeds both the frame reader
    (:class:`hexapose.replay.logread.FrameReader`) and the reader of the
-   recorded solves (:class:`hexapose.replay.recorded.SolveReader`).
+   recorded solves (:class:`hexapose.replay.recorded.SolveReader`).  In a
+   compact log each reader only checks and copies a chunk's blocks; all the
+   CanFrames (Ticks) blocks are then decoded together, one gather per column
+   (:func:`hexapose.replay.format.decode_frames_blocks`,
+   :func:`~hexapose.replay.format.decode_seq_blocks`): the cost follows the
+   frames, not the number of blocks.
 1. The /can/rx frames are decoded with the codec built from the log's own DBC
    (:func:`hexapose.replay.batchdecode.decode_frames`, the codec's tables
    applied to whole arrays).
