@@ -40,7 +40,9 @@ from .geometry import Geometry
 from .measurement import Measurement
 from .pose import Pose
 from .rotation import Array, matrix_to_quat, quat_to_matrix
+from . import pipeline as Pl
 from .pipeline import DEFAULT_TUNING, SolverTuning, diagnose
+from . import sensors as SM
 from .sensors import name as sensor_name
 from .sensors import to_geometric_batch
 
@@ -158,7 +160,7 @@ def _distance(ell: float, p1: Array, R1: Array, p2: Array, R2: Array) -> Array:
 
 
 def _step_norm(ell: float, dx: Array) -> Array:
-    return np.sqrt(_dot(dx[:, :3], dx[:, :3]) + ell * ell * _dot(dx[:, 3:], dx[:, 3:]))
+    return Pl.step_norm(dx[:, 0], dx[:, 1], dx[:, 2], dx[:, 3], dx[:, 4], dx[:, 5], ell)
 
 
 def _wrap(a: Array) -> Array:
@@ -264,64 +266,32 @@ def _predict_T(C: K.Consts, lay: _Layout, pT: Array, RT: Array, jac: bool, only:
     else:
         need = need_leg = [True] * n
     J = np.empty((6, n, M)) if jac else None
-    px, py, pz = pT[0], pT[1], pT[2]
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = RT[0, 0], RT[0, 1], RT[0, 2], RT[1, 0], RT[1, 1], RT[1, 2], RT[2, 0], RT[2, 1], RT[2, 2]
+    p = (pT[0], pT[1], pT[2])
+    R = (RT[0, 0], RT[0, 1], RT[0, 2], RT[1, 0], RT[1, 1], RT[1, 2], RT[2, 0], RT[2, 1], RT[2, 2])
     legs = []
     pts = [(C.a[i], C.b[i]) for i in range(6)] + [(C.ap[k], C.bp[k]) for k in range(lay.npass)]
-    for row, ((ax, ay, az), (bx, by, bz)) in enumerate(pts):
+    for row, (a, b) in enumerate(pts):
         if not need_leg[row]:
             legs.append(None)
             continue
-        qx = r00 * bx + r01 * by + r02 * bz
-        qy = r10 * bx + r11 * by + r12 * bz
-        qz = r20 * bx + r21 * by + r22 * bz
-        dx = px + qx - ax
-        dy = py + qy - ay
-        dz = pz + qz - az
-        rho = np.sqrt(dx * dx + dy * dy + dz * dz)
+        d, q = SM.leg_vector(p, R, a, b)
+        rho = SM.leg_length(d)
         pred[row] = rho
         if row < 6:
-            legs.append((dx, dy, dz, qx, qy, qz, rho))
+            legs.append((d, q, rho))
         if jac:
-            inv = 1.0 / rho
-            nx, ny, nz = dx * inv, dy * inv, dz * inv
-            J[0, row], J[1, row], J[2, row] = nx, ny, nz  # type: ignore[index]
-            J[3, row] = qy * nz - qz * ny  # type: ignore[index]
-            J[4, row] = qz * nx - qx * nz  # type: ignore[index]
-            J[5, row] = qx * ny - qy * nx  # type: ignore[index]
+            J[:, row] = SM.pose_row(SM.length_gradient(d, rho), q)  # type: ignore[index]
     row = 6 + lay.npass
     for i, kind in lay.enc_cols:
         if not need[row]:
             row += 1
             continue
-        dx, dy, dz, qx, qy, qz, rho = legs[i]  # type: ignore[misc]
-        u, v, w = C.u[i], C.v[i], C.w[i]
-        X = dx * w[0] + dy * w[1] + dz * w[2]
-        Y = -(dx * v[0] + dy * v[1] + dz * v[2])
-        hh = np.maximum(X * X + Y * Y, 1e-300)
-        if kind == 1:
-            pred[row] = np.arctan2(Y, X)
-            if jac:
-                k = -1.0 / hh
-                gx = k * (X * v[0] + Y * w[0])
-                gy = k * (X * v[1] + Y * w[1])
-                gz = k * (X * v[2] + Y * w[2])
-        else:
-            s = dx * u[0] + dy * u[1] + dz * u[2]
-            h = np.sqrt(hh)
-            pred[row] = np.arctan2(s, h)
-            if jac:
-                r2 = rho * rho
-                k1 = h / r2
-                k2 = s / (h * r2)
-                gx = k1 * u[0] - k2 * (dx - s * u[0])
-                gy = k1 * u[1] - k2 * (dy - s * u[1])
-                gz = k1 * u[2] - k2 * (dz - s * u[2])
+        d, q, rho = legs[i]  # type: ignore[misc]
+        X, Y, s, hh = SM.ujoint_xy(d, C.u[i], C.v[i], C.w[i])
+        pred[row] = SM.t1_angle(X, Y) if kind == 1 else SM.t2_angle(s, hh)
         if jac:
-            J[0, row], J[1, row], J[2, row] = gx, gy, gz  # type: ignore[index]
-            J[3, row] = qy * gz - qz * gy  # type: ignore[index]
-            J[4, row] = qz * gx - qx * gz  # type: ignore[index]
-            J[5, row] = qx * gy - qy * gx  # type: ignore[index]
+            g = SM.t1_gradient(X, Y, hh, C.v[i], C.w[i]) if kind == 1 else SM.t2_gradient(d, s, hh, rho, C.u[i])
+            J[:, row] = SM.pose_row(g, q)  # type: ignore[index]
         row += 1
     return pred, J
 
@@ -403,7 +373,7 @@ class _LinB:
         self.rr = np.einsum("nm,nm->m", resT, resT)
         gdx = sum(g[a] * dxT[a] for a in range(6))
         self.chi2_lin = np.where(self.ok, np.maximum(0.0, self.rr - gdx), self.rr)
-        self.step = np.where(self.ok, np.sqrt(dxT[0] ** 2 + dxT[1] ** 2 + dxT[2] ** 2 + C.ell * C.ell * (dxT[3] ** 2 + dxT[4] ** 2 + dxT[5] ** 2)), np.inf)
+        self.step = np.where(self.ok, Pl.step_norm(dxT[0], dxT[1], dxT[2], dxT[3], dxT[4], dxT[5], C.ell), np.inf)
 
 
 def _diagnose_rows(C: K.Consts, lay: _Layout, meas: Array, p: Array, R: Array, rows: np.ndarray, tu: SolverTuning) -> np.ndarray:
@@ -818,8 +788,9 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
         ra, rb = rT[:, :m].T, rT[:, m:].T
         if ensure_one:
             both = ga & gb
-            ga = np.where(both, ~(rra <= rrb), ga)  # the best raw one (first on ties) is linearised
-            gb = np.where(both, rra <= rrb, gb)
+            sec = Pl.second_better(rra, rrb)  # the best raw one (first on ties) is linearised
+            ga = np.where(both, sec, ga)
+            gb = np.where(both, ~sec, gb)
         da, db = blank(m), blank(m)
         ka, kb = np.nonzero(~ga)[0], np.nonzero(~gb)[0]
         if ka.size + kb.size:
@@ -854,10 +825,10 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
             if vs.size == 0:
                 continue
             A, B = pair_eval(vs, rp[vs, s, 0], rR[vs, s, 0], rp[vs, s, 1], rR[vs, s, 1], ensure_one=False)
-            rad = np.minimum(max_move, 0.5 * _distance(ell, rp[vs, s, 0], rR[vs, s, 0], rp[vs, s, 1], rR[vs, s, 1]))
-            s0 = np.where(A["step"] > rad, A["rr"], A["chi2"])
-            s1 = np.where(B["step"] > rad, B["rr"], B["chi2"])
-            second = s1 < s0
+            rad = Pl.branch_radius(_distance(ell, rp[vs, s, 0], rR[vs, s, 0], rp[vs, s, 1], rR[vs, s, 1]), max_move)
+            s0 = Pl.score(A["rr"], A["chi2"], A["step"], rad)
+            s1 = Pl.score(B["rr"], B["chi2"], B["step"], rad)
+            second = Pl.second_better(s0, s1)
             chosen = {key: np.where(second.reshape((-1,) + (1,) * (A[key].ndim - 1)), B[key], A[key]) for key in A}
             take(slot_data[s], chosen, vs)
             pose_p[vs, s] = np.where(second[:, None], rp[vs, s, 1], rp[vs, s, 0])
@@ -869,7 +840,7 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
         if allg.size:
             rr0 = np.where(cf.valid[rows[allg], 0], slot_data[0]["rr"][allg], np.inf)
             rr1 = np.where(cf.valid[rows[allg], 1], slot_data[1]["rr"][allg], np.inf)
-            s_best = np.where(rr1 < rr0, 1, 0)
+            s_best = np.where(Pl.second_better(rr0, rr1), 1, 0)
             for s in (0, 1):
                 at = allg[s_best == s]
                 lin_into(slot_data[s], at, at, pose_p[at, s], pose_R[at, s])
@@ -899,22 +870,22 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
         else:
             pa, Ra, pb, Rb = pose_p[t, 0], pose_R[t, 0], pose_p[t, 1], pose_R[t, 1]
         dpx, dpy, dpz = pa[:, 0] - pb[:, 0], pa[:, 1] - pb[:, 1], pa[:, 2] - pb[:, 2]
-        rad = np.minimum(max_move, 0.5 * np.sqrt(dpx * dpx + dpy * dpy + dpz * dpz))
+        rad = Pl.branch_radius(np.sqrt(dpx * dpx + dpy * dpy + dpz * dpz), max_move)
         exact = ~(rad < max_move)  # capped by the position alone (or NaN: stays NaN either way)
         stA, stB = A["step"][t], B["step"][t]
         need = ~exact & ((np.isfinite(stA) & (stA > rad)) | (np.isfinite(stB) & (stB > rad)))
         if np.any(need):
             ni = np.nonzero(need)[0]
-            rad[ni] = np.minimum(max_move, 0.5 * _distance(ell, pa[ni], Ra[ni], pb[ni], Rb[ni]))
+            rad[ni] = Pl.branch_radius(_distance(ell, pa[ni], Ra[ni], pb[ni], Rb[ni]), max_move)
             exact[ni] = True
-        sa = np.where(stA > rad, A["rr"][t], A["chi2"][t])
-        sb = np.where(stB > rad, B["rr"][t], B["chi2"][t])
-        pick_b = sb < sa
+        sa = Pl.score(A["rr"][t], A["chi2"][t], stA, rad)
+        sb = Pl.score(B["rr"][t], B["chi2"][t], stB, rad)
+        pick_b = Pl.second_better(sa, sb)
         pick[t] = pick_b
         radius[t] = rad
         rad_exact[t] = exact
         runner = np.where(pick_b, sa, sb)
-        ambiguous[t] = (dof > 0) & (runner <= T)
+        ambiguous[t] = Pl.ambiguous(runner, dof, T)
         alt_p[t] = np.where(pick_b[:, None], pa, pb)
         alt_R[t] = np.where(pick_b[:, None, None], Ra, Rb)
     # the best candidate's data
@@ -933,7 +904,7 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
         p, R = bp.copy(), bR.copy()
         its = np.zeros(M, dtype=np.int64)
         kept = np.ones(M, dtype=bool)
-        rho_min = np.maximum(1e-3, _colreduce(np.minimum, meas_r, 6))
+        rho_min = Pl.refine_scale(_colreduce(np.minimum, meas_r, 6))
         acc = np.zeros(M)  # sum of step norms: an upper bound of the distance moved (as solving._refine)
         active = has_dx.copy()
         dx = b_dx.copy()
@@ -954,19 +925,20 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
             lb = far[~rad_exact[a[far]]]
             if lb.size:  # past the lower bound of the radius: the exact radius decides
                 al_ = a[lb]
-                radius[al_] = np.minimum(max_move, 0.5 * _distance(ell, pose_p[al_, 0], pose_R[al_, 0], pose_p[al_, 1], pose_R[al_, 1]))
+                radius[al_] = Pl.branch_radius(_distance(ell, pose_p[al_, 0], pose_R[al_, 0], pose_p[al_, 1], pose_R[al_, 1]), max_move)
                 rad_exact[al_] = True
                 rad_a = _rows(radius, a)
                 far = np.nonzero(_rows(acc, a) > rad_a)[0]
-            left = ~np.isfinite(s)
+            moved = np.zeros(a.size)  # (0: the sum of the steps, its upper bound, is within the radius)
             if far.size:
                 af = a[far]
-                left[far] |= _distance(ell, bp[af], bR[af], pn[far], Rn[far]) > rad_a[far]
+                moved[far] = _distance(ell, bp[af], bR[af], pn[far], Rn[far])
+            left = Pl.left_branch(s, moved, rad_a)
             p[a], R[a] = pn, Rn
             la_ = a[left]
             kept[la_] = False
             p[la_], R[la_] = bp[la_], bR[la_]
-            stop = left | (s < tol) | (s * s / _rows(rho_min, a) < tol)
+            stop = left | Pl.refine_converged(s, _rows(rho_min, a), tol)
             active[a[stop]] = False
             cont = a[~stop]
             if cont.size and _ < max_iter - 1:
@@ -978,14 +950,14 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
         its = np.where(skipped, 0, its)
         res_final = _weighted_residuals(lay, meas_r, _predict(C, G, lay, p, R, False)[0])
         chi2 = _dot(res_final, res_final)
-        incons = (dof > 0) & (chi2 > T)
+        incons = Pl.inconsistent(chi2, dof, T)
         worst = _diagnose_rows(C, lay, meas_r, p, R, incons, tu)
     else:
         p, R = bp, bR
         its = np.zeros(M, dtype=np.int64)
         kept = np.zeros(M, dtype=bool)
         chi2 = b_chi2
-        incons = (dof > 0) & (chi2 > T)
+        incons = Pl.inconsistent(chi2, dof, T)
         worst = _diagnose_rows(C, lay, meas_r, bp, bR, incons, tu)
         res_final = b_res
     if res_out is not None:
@@ -995,7 +967,7 @@ def _select_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, cf: _CF, refi
             phys = np.where(used_best, np.nan, phys)
         res_out[rows] = phys
     status = np.where(incons, INCONSISTENT, np.where(ambiguous, AMBIGUOUS, UNIQUE)).astype(np.int8)
-    cost = chi2 / dof if dof > 0 else np.where(chi2 == 0, 0.0, np.inf)
+    cost = Pl.cost(chi2, dof)
     return {
         "rows": rows, "p": p, "R": R, "status": status, "cost": cost, "iterations": its, "refined": kept,
         "worst": worst, "n_candidates": nvalid, "alt_p": alt_p, "alt_R": alt_R,
@@ -1161,56 +1133,29 @@ def _lin_s(C: K.Consts, fc: _FastConsts, meas: Array, X: Array, full: bool = Tru
     """
     K_ = X.shape[1]
     wL, wE = C.wL, C.wE
-    R = X[3:].reshape(3, 3, K_)
-    Bx, By, Bz = fc.B[0], fc.B[1], fc.B[2]
-    q = np.empty((3, 6, K_))
-    for r in range(3):
-        qr = q[r]
-        np.multiply(R[r, 0], Bx, out=qr)
-        qr += R[r, 1] * By
-        qr += R[r, 2] * Bz
-    d = q + X[:3, None, :]
-    d -= fc.A
-    rho = d[0] * d[0]
-    rho += d[1] * d[1]
-    rho += d[2] * d[2]
-    np.sqrt(rho, out=rho)
+    # the sensor model (sensors.py) on the six legs stacked: every component (6, K)
+    d, q = SM.leg_vector(X[:3], X[3:], fc.A, fc.B)
+    rho = SM.leg_length(d)
     res = np.empty((10, K_))
     np.subtract(meas[:6], rho, out=res[:6])
     res[:6] *= wL
     e = fc.legs
-    de, qe, rhoe = d[:, e], q[:, e], rho[e]
-    U, V, W = fc.U, fc.V, fc.W
-    Xe = de[0] * W[0] + de[1] * W[1] + de[2] * W[2]
-    Y = de[0] * V[0] + de[1] * V[1] + de[2] * V[2]
-    np.negative(Y, out=Y)
-    hh = Xe * Xe + Y * Y
-    np.maximum(hh, 1e-300, out=hh)
-    t = np.subtract(meas[6:8], np.arctan2(Y, Xe))
-    res[6:8] = _wrap(t)
+    de, qe, rhoe = [c[e] for c in d], [c[e] for c in q], rho[e]  # the two encoder legs, (2, K)
+    Xe, Y, s, hh = SM.ujoint_xy(de, fc.U, fc.V, fc.W)
+    res[6:8] = _wrap(meas[6:8] - SM.t1_angle(Xe, Y))
     res[6:8] *= wE
-    s = de[0] * U[0] + de[1] * U[1] + de[2] * U[2]
-    h = np.sqrt(hh)
-    np.subtract(meas[8:10], np.arctan2(s, h), out=res[8:10])
+    np.subtract(meas[8:10], SM.t2_angle(s, hh), out=res[8:10])
     res[8:10] *= wE
     if not full:
         return {"res": res}
     J = np.empty((6, 10, K_))
-    np.multiply(d, wL / rho, out=J[:3, :6])
-    k = -wE / hh
-    np.multiply(Xe * V + Y * W, k, out=J[:3, 6:8])
-    r2 = rhoe * rhoe
-    k1 = wE * h / r2
-    k2 = wE * s / (h * r2)
-    np.subtract(k1 * U, k2 * (de - s * U), out=J[:3, 8:10])
-    # rotation columns: lever arm q x the translation column, the six legs, then the four encoders
-    # (t1 and t2 rows of legs i, j as a (2, 2, K) view against q of legs i, j)
-    for a, (u_, v_) in ((3, (1, 2)), (4, (2, 0)), (5, (0, 1))):
-        np.multiply(q[u_], J[v_, :6], out=J[a, :6])
-        J[a, :6] -= q[v_] * J[u_, :6]
-        e4 = J[a, 6:].reshape(2, 2, K_)
-        np.multiply(qe[u_], J[v_, 6:].reshape(2, 2, K_), out=e4)
-        e4 -= qe[v_] * J[u_, 6:].reshape(2, 2, K_)
+    for rows, g, q_, w in (
+        (slice(0, 6), SM.length_gradient(d, rho), q, wL),
+        (slice(6, 8), SM.t1_gradient(Xe, Y, hh, fc.V, fc.W), qe, wE),
+        (slice(8, 10), SM.t2_gradient(de, s, hh, rhoe, fc.U), qe, wE),
+    ):
+        for a, col in enumerate(SM.pose_row(g, q_)):
+            np.multiply(col, w, out=J[a, rows])
     del q, d, qe, de  # cache-warm memory for the normal equations
     # normal equations: upper triangle packed by rows (N[a, a:] = Np[_UP[a]:_UP[a] + 6 - a]), one einsum per row
     N = np.empty((21, K_))
@@ -1224,9 +1169,7 @@ def _lin_s(C: K.Consts, fc: _FastConsts, meas: Array, X: Array, full: bool = Tru
     gdx = g[0] * dxT[0]
     for a in range(1, 6):
         gdx += g[a] * dxT[a]
-    e2 = C.ell * C.ell
-    step = dxT[0] * dxT[0] + dxT[1] * dxT[1] + dxT[2] * dxT[2] + e2 * (dxT[3] * dxT[3] + dxT[4] * dxT[4] + dxT[5] * dxT[5])
-    np.sqrt(step, out=step)
+    step = Pl.step_norm(dxT[0], dxT[1], dxT[2], dxT[3], dxT[4], dxT[5], C.ell)
     return {"res": res, "dx": dxT, "ok": ok, "rr": rr, "chi2": np.maximum(0.0, rr - gdx), "step": step}
 
 
@@ -1372,33 +1315,21 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
     # --- gate (solving._gated): the lengths the closed form did not use, (no, 2, M) at once
     Lmax = np.maximum(np.maximum(Lc[0], Lc[1]), np.maximum(np.maximum(Lc[2], Lc[3]), np.maximum(Lc[4], Lc[5])))
     lim = tu.gate_limits(cond, Lmax, 1.0 / C.wL, 1.0 / C.wE)[0] * C.wL  # on weighted length residuals
-    Bk = fc.Bk4
-    dd = None
-    for r in range(3):
-        q = X2[3 + 3 * r] * Bk[0]
-        q += X2[4 + 3 * r] * Bk[1]
-        q += X2[5 + 3 * r] * Bk[2]
-        q += X2[r]
-        q -= fc.Ak4[r]
-        q *= q
-        if dd is None:
-            dd = q
-        else:
-            dd += q
-    np.sqrt(dd, out=dd)
-    rk = rho[:, None, :] - dd  # (no, 2, M)
+    dd = SM.leg_length(SM.leg_vector(X2[:3], X2[3:], fc.Ak4, fc.Bk4)[0])  # (no, 2, M)
+    rk = rho[:, None, :] - dd
     rk *= C.wL
     rk[:, :, :] *= (kbest != fc.ks[:, None])[:, None, :]  # the leg the closed form used: residual 0
     gated = np.any(np.abs(rk) > lim, axis=0)
     rk *= rk
     rr = rk.sum(axis=0)
-    del dd, rk, q
+    del dd, rk
     ga, gb = gated[0], gated[1]
     rra, rrb = rr[0], rr[1]
     both = ga & gb
-    # at least the best raw one is linearised
-    ga = np.where(both, ~(rra <= rrb), ga)
-    gb = np.where(both, rra <= rrb, gb)
+    # at least the best raw one (the first on ties) is linearised
+    sec = Pl.second_better(rra, rrb)
+    ga = np.where(both, sec, ga)
+    gb = np.where(both, ~sec, gb)
     # --- linearise: set 1 = each row's first kept candidate, set 2 = the b of rows keeping both
     X1 = np.where(ga, X2[:, 1], X2[:, 0])
     l1 = _lin_s(C, fc, meas, X1)
@@ -1407,22 +1338,22 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
     l2 = _lin_s(C, fc, meas[:, two], X2[:, 1][:, two]) if two.size else None
     # scores: rr if the step leaves the branch, else chi2_lin; a gated candidate: its raw rr
     dpx, dpy, dpz = X2[0, 0] - X2[0, 1], X2[1, 0] - X2[1, 1], X2[2, 0] - X2[2, 1]
-    rad = np.minimum(max_move, 0.5 * np.sqrt(dpx * dpx + dpy * dpy + dpz * dpz))
+    rad = Pl.branch_radius(np.sqrt(dpx * dpx + dpy * dpy + dpz * dpz), max_move)
     lb = rad < max_move  # only a lower bound of the radius: the exact one is needed if a step exceeds it
     step1 = l1["step"]
     irregular |= ~l1["ok"] | (lb & (step1 > rad))
-    score1 = np.where(step1 > rad, l1["rr"], l1["chi2"])
+    score1 = Pl.score(l1["rr"], l1["chi2"], step1, rad)
     sa = np.where(ga, rra, score1)  # a kept -> a is in set 1
     sb = np.where(ga, score1, rrb)  # a gated -> b is in set 1 (b kept)
     if l2 is not None:
         st2, rad2 = l2["step"], rad[two]
         irregular[two] |= ~l2["ok"] | (lb[two] & (st2 > rad2))
-        sb[two] = np.where(st2 > rad2, l2["rr"], l2["chi2"])
-    pick_b = sb < sa
+        sb[two] = Pl.score(l2["rr"], l2["chi2"], st2, rad2)
+    pick_b = Pl.second_better(sa, sb)
     runner = np.where(pick_b, sa, sb)
     dof = 6 + 4 - 6
     T = tu.threshold(dof)
-    ambiguous = runner <= T
+    ambiguous = Pl.ambiguous(runner, dof, T)
     # the best must be a linearised candidate (it is, unless every kept one scores worse than a gated one)
     irregular |= np.where(pick_b, gb, ga)
     from_2 = pick_b & ~ga  # best = b and a was kept: b's data is in set 2
@@ -1439,7 +1370,7 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
     if refine:
         its = np.zeros(M, dtype=np.int64)
         acc = np.zeros(M)
-        rho_min = np.maximum(1e-3, np.minimum(np.minimum(np.minimum(Lc[0], Lc[1]), np.minimum(Lc[2], Lc[3])), np.minimum(Lc[4], Lc[5])))
+        rho_min = Pl.refine_scale(np.minimum(np.minimum(np.minimum(Lc[0], Lc[1]), np.minimum(Lc[2], Lc[3])), np.minimum(Lc[4], Lc[5])))
         # one step here; the few rows that want more (~8 % on noisy data) are continued by the
         # caller over all chunks at once (_fast_more), not in a small pass per chunk
         defer = defer and max_iter > 1
@@ -1453,7 +1384,7 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
         its = np.zeros(M, dtype=np.int64)
         kept = np.zeros(M, dtype=bool)
         chi2 = b_chi2
-    irregular |= chi2 > T  # inconsistent: the general path's w-test names the worst sensor
+    irregular |= Pl.inconsistent(chi2, dof, T)  # the general path's w-test names the worst sensor
     out = {
         "X": X, "Xalt": Xalt, "status": np.where(ambiguous, AMBIGUOUS, UNIQUE).astype(np.int8), "cost": chi2 / dof,
         "iterations": its, "refined": kept, "condition": cond, "irregular": irregular, "pending": pending,
@@ -1472,26 +1403,24 @@ def _gn_loop(C: K.Consts, fc: _FastConsts, meas: Array, X: Array, a: np.ndarray 
     the branch radius) or with a non-finite step is flagged irregular.
     Returns the new X and the rows that want another step after the last one.
     """
-    e2 = C.ell * C.ell
     cont = np.zeros(0, dtype=np.intp)
     for it in range(n_iter):
         Xn = _rotate_left_f(dx, X if a is None else X[:, a])
-        s = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2] + e2 * (dx[3] * dx[3] + dx[4] * dx[4] + dx[5] * dx[5])
-        np.sqrt(s, out=s)
+        s = Pl.step_norm(dx[0], dx[1], dx[2], dx[3], dx[4], dx[5], C.ell)
         if a is None:
             del X  # the old block: memory for the next allocation
             its += 1
             acc += s
             X = Xn
-            irregular |= ~np.isfinite(s) | (acc > rad)
-            stop = (s < tol) | (s * s / rho_min < tol)
+            irregular |= Pl.left_branch(s, acc, rad)  # (on the bounds: the general path decides exactly)
+            stop = Pl.refine_converged(s, rho_min, tol)
             cont = np.nonzero(~stop)[0]
         else:
             its[a] += 1
             acc[a] += s
             X[:, a] = Xn
-            irregular[a] |= ~np.isfinite(s) | (acc[a] > rad[a])
-            stop = (s < tol) | (s * s / rho_min[a] < tol)
+            irregular[a] |= Pl.left_branch(s, acc[a], rad[a])
+            stop = Pl.refine_converged(s, rho_min[a], tol)
             cont = a[~stop]
         if cont.size == 0 or it == n_iter - 1:
             break
@@ -1515,7 +1444,7 @@ def _fast_more(C: K.Consts, fc: _FastConsts, meas: Array, X: Array, its: np.ndar
         X, _ = _gn_loop(C, fc, meas, X, a, nl["dx"][:, ok], its, acc, rad, rho_min, n_iter, tol, irregular)
     res = _lin_s(C, fc, meas, X, full=False)["res"]
     chi2 = np.einsum("nm,nm->m", res, res)
-    irregular |= chi2 > tu.threshold(4)
+    irregular |= Pl.inconsistent(chi2, 4, tu.threshold(4))  # dof of four_angles: 10 measurements - 6
     return X, chi2, irregular
 
 
@@ -1527,7 +1456,6 @@ def _newton_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, p0: Array, R0
     M = meas.shape[0]
     p, R = p0.copy(), R0.copy()
     rho_m = meas[:, :6]
-    e2 = C.ell * C.ell
     outcome = np.zeros(M, dtype=np.int8)  # 0 running/capped, 1 converged, 2 diverged, 3 singular
     its = np.zeros(M, dtype=np.int64)
     Jl = np.tile(np.eye(6), (M, 1, 1))
@@ -1559,15 +1487,15 @@ def _newton_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, p0: Array, R0
         a2, dx2 = a[ok], dx[ok]
         p[a2] = p[a2] + dx2[:, :3]
         R[a2] = _rotate_left(dx2[:, 3:], R[a2])
-        step = np.sqrt(_dot(dx2[:, :3], dx2[:, :3]) + e2 * _dot(dx2[:, 3:], dx2[:, 3:]))
+        step = _step_norm(C.ell, dx2)
         moved = np.sqrt(_dot(p[a2] - p0[a2], p[a2] - p0[a2]))
-        div = ~np.isfinite(step) | (step > tu.newton_diverge) | (moved > tu.newton_diverge)
+        div = Pl.diverged(step, moved, tu)
         outcome[a2[div]] = 2
         outcome[a2[~div & (step < tol)]] = 1
     with np.errstate(all="ignore"):
         cond = np.linalg.cond(Jl)
     cond = np.where(outcome == 3, np.inf, cond)
-    outcome = np.where((outcome == 1) & ~(cond < tu.newton_singular_cond), 3, outcome)
+    outcome = np.where((outcome == 1) & Pl.singular(cond, tu), 3, outcome)
     return {"p": p, "R": R, "outcome": outcome, "iterations": its, "condition": cond}
 
 
@@ -1954,13 +1882,13 @@ def _batch_newton(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, prior: Po
     dof = lay.n - 6
     chi2 = _dot(res[:, 6:], res[:, 6:])
     T = tu.threshold(dof)
-    incons = (dof > 0) & (chi2 > T)
+    incons = Pl.inconsistent(chi2, dof, T)
     out.position[cr] = r["p"][conv]
     out.quaternion[cr] = q
     out.status[cr] = np.where(incons, INCONSISTENT, UNIQUE)
-    out.cost[cr] = chi2 / dof if dof > 0 else 0.0
+    out.cost[cr] = Pl.cost(chi2, dof)
     out.n_candidates[cr] = 1
     if np.any(incons):
         names = np.array(lay.names, dtype=object)
-        w = names[6 + np.argmax(np.abs(res[:, 6:]), axis=1)]
+        w = names[6 + Pl.largest_residual(res[:, 6:])]
         out.worst[cr[incons]] = w[incons]

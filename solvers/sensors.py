@@ -43,8 +43,9 @@ encoder_sigma.
 
 from __future__ import annotations
 
+import math
 import re
-from typing import Mapping, NamedTuple, Sequence
+from typing import Any, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -318,7 +319,94 @@ def parameter_delta(reference: Geometry, geometry: Geometry) -> Array:
     return out
 
 
-# --------------------------------------------------------------------------- forward model and Jacobians
+# --------------------------------------------------------------------------- the sensor model on components
+#
+# The forward model and the pose-Jacobian rows written once, on components: a vector is three values,
+# a rotation nine (row-major), each value a float or an array (all broadcasting together).  The
+# solvers' column forms call these on (M,) columns or on stacks of legs (:mod:`.batch`), the
+# array form below (:func:`linearise`) on (N, m) blocks, the inverse kinematics (:mod:`.ik`) on
+# (N, 6).  The per-tick form on floats, compiled ahead of time, is :func:`.kernel.linearise`.
+
+Comps = Sequence[Any]
+"""A vector (3) or a row-major rotation (9) as components, each a float or an array."""
+
+
+def leg_vector(p: Comps, R: Comps, a: Comps, b: Comps) -> tuple[tuple[Any, Any, Any], tuple[Any, Any, Any]]:
+    """(d, q) of a leg: q = R b (the platform joint's lever arm), d = p + R b - a (joint to joint), base frame, m.
+
+    p: platform position, a: base joint (base frame), b: platform joint (platform frame), R: platform to base.
+    """
+    qx = R[0] * b[0] + R[1] * b[1] + R[2] * b[2]
+    qy = R[3] * b[0] + R[4] * b[1] + R[5] * b[2]
+    qz = R[6] * b[0] + R[7] * b[1] + R[8] * b[2]
+    return (p[0] + qx - a[0], p[1] + qy - a[1], p[2] + qz - a[2]), (qx, qy, qz)
+
+
+def leg_length(d: Comps) -> Any:
+    """rho = |d| (m): the reading of a length sensor (before its offset)."""
+    return _sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+
+
+def ujoint_xy(d: Comps, u: Comps, v: Comps, w: Comps) -> tuple[Any, Any, Any, Any]:
+    """(X, Y, s, X^2 + Y^2) of leg vector d in its U-joint frame (u, v, w): X = d.w, Y = -d.v, s = d.u.
+
+    t1 = atan2(Y, X), t2 = atan2(s, sqrt(X^2 + Y^2)) (:func:`t1_angle`, :func:`t2_angle`); X^2 + Y^2 is kept
+    above 1e-300 so that the gradients stay finite at the singularity (|t2| = 90 deg).
+    """
+    X = d[0] * w[0] + d[1] * w[1] + d[2] * w[2]
+    Y = -(d[0] * v[0] + d[1] * v[1] + d[2] * v[2])
+    s = d[0] * u[0] + d[1] * u[1] + d[2] * u[2]
+    hh = X * X + Y * Y
+    hh = np.maximum(hh, 1e-300) if isinstance(hh, np.ndarray) else max(hh, 1e-300)
+    return X, Y, s, hh
+
+
+def t1_angle(X: Any, Y: Any) -> Any:
+    """t1 = atan2(Y, X) (rad), from :func:`ujoint_xy`."""
+    return np.arctan2(Y, X)
+
+
+def t2_angle(s: Any, hh: Any) -> Any:
+    """t2 = atan2(s, sqrt(X^2 + Y^2)) (rad), from :func:`ujoint_xy`."""
+    return np.arctan2(s, _sqrt(hh))
+
+
+def length_gradient(d: Comps, rho: Any) -> tuple[Any, Any, Any]:
+    """d rho / d d = n = d / rho (unit leg direction)."""
+    inv = 1.0 / rho
+    return d[0] * inv, d[1] * inv, d[2] * inv
+
+
+def t1_gradient(X: Any, Y: Any, hh: Any, v: Comps, w: Comps) -> tuple[Any, Any, Any]:
+    """d t1 / d d = -(X v + Y w) / (X^2 + Y^2)."""
+    k = -1.0 / hh
+    return k * (X * v[0] + Y * w[0]), k * (X * v[1] + Y * w[1]), k * (X * v[2] + Y * w[2])
+
+
+def t2_gradient(d: Comps, s: Any, hh: Any, rho: Any, u: Comps) -> tuple[Any, Any, Any]:
+    """d t2 / d d = (h u - (s / h) (d - s u)) / rho^2, h = sqrt(X^2 + Y^2)."""
+    h = _sqrt(hh)
+    r2 = rho * rho
+    k1 = h / r2
+    k2 = s / (h * r2)
+    return k1 * u[0] - k2 * (d[0] - s * u[0]), k1 * u[1] - k2 * (d[1] - s * u[1]), k1 * u[2] - k2 * (d[2] - s * u[2])
+
+
+def pose_row(g: Comps, q: Comps) -> tuple[Any, Any, Any, Any, Any, Any]:
+    """Jacobian row w.r.t. (dp, dtheta) of a reading whose gradient w.r.t. d is g: (g, q x g), q = R b."""
+    return g[0], g[1], g[2], q[1] * g[2] - q[2] * g[1], q[2] * g[0] - q[0] * g[2], q[0] * g[1] - q[1] * g[0]
+
+
+def _sqrt(x: Any) -> Any:
+    return np.sqrt(x) if isinstance(x, np.ndarray) else math.sqrt(x)
+
+
+def _rows3(R: Array) -> list[Array]:
+    """The nine components R[..., r, c] of rotations (..., 3, 3), row-major."""
+    return [R[..., r, c] for r in range(3) for c in range(3)]
+
+
+# --------------------------------------------------------------------------- forward model and Jacobians (arrays)
 
 
 def _as_rotations(rotations: Array) -> Array:
