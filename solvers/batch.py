@@ -589,10 +589,7 @@ def _cf_six(C: K.Consts, G: Geometry, lay: _Layout, L: Array, t1: Array, t2: Arr
 
 
 def _length_misfit_b(C: K.Consts, G: Geometry, L: Array, p: Array, R: Array, skip: Array) -> Array:
-    q = np.einsum("mij,lj->mli", R, G.B)
-    d = q + p[:, None, :] - G.A
-    rho = np.sqrt(np.einsum("mli,mli->ml", d, d))
-    e2 = (rho - L) ** 2
+    e2 = (SM.leg_lengths(G.A, G.B, p, R) - L) ** 2
     e2[skip] = 0.0
     return e2.sum(axis=1)
 
@@ -1463,11 +1460,10 @@ def _newton_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, p0: Array, R0
         a = np.nonzero(outcome == 0)[0]
         if a.size == 0:
             break
-        q = np.einsum("mij,lj->mli", R[a], G.B)
-        d = q + p[a, None, :] - G.A
-        rho = np.sqrt(np.einsum("mli,mli->ml", d, d))
-        n = d / rho[..., None]
-        J = np.concatenate((n, np.cross(q, n)), axis=2)
+        pc, Rc = SM.pose_components(p[a], R[a])
+        d, q = SM.leg_vector(pc, Rc, SM.columns(G.A), SM.columns(G.B))
+        rho = SM.leg_length(d)
+        J = np.stack(SM.pose_row(SM.length_gradient(d, rho), q), axis=-1)  # (M, 6 legs, 6)
         its[a] += 1
         rhs = rho_m[a] - rho
         try:

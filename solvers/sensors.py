@@ -401,9 +401,30 @@ def _sqrt(x: Any) -> Any:
     return np.sqrt(x) if isinstance(x, np.ndarray) else math.sqrt(x)
 
 
-def _rows3(R: Array) -> list[Array]:
-    """The nine components R[..., r, c] of rotations (..., 3, 3), row-major."""
-    return [R[..., r, c] for r in range(3) for c in range(3)]
+def pose_components(positions: Array, rotations: Array) -> tuple[list[Array], list[Array]]:
+    """N poses (N, 3), (N, 3, 3) as components (N, 1) that broadcast against (m,) per-sensor constants."""
+    p = np.asarray(positions, dtype=float).reshape(-1, 3)
+    R = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
+    return [p[:, k, None] for k in range(3)], [R[:, r, c, None] for r in range(3) for c in range(3)]
+
+
+def columns(V: Array) -> list[Array]:
+    """Per-sensor vectors (m, 3) as three (m,) components."""
+    return [V[:, k] for k in range(3)]
+
+
+def leg_lengths(A: Array, B: Array, positions: Array, rotations: Array) -> Array:
+    """(N, m) lengths rho of m legs (joints A, B (m, 3)) at N poses."""
+    pc, Rc = pose_components(positions, rotations)
+    return leg_length(leg_vector(pc, Rc, columns(A), columns(B))[0])  # type: ignore[no-any-return]
+
+
+def readings(A: Array, B: Array, U: Array, V: Array, W: Array, positions: Array, rotations: Array) -> tuple[Array, Array, Array]:
+    """(rho, t1, t2), each (N, m), of m legs (joints A, B and U-joint axes U, V, W, all (m, 3)) at N poses (the inverse kinematics)."""
+    pc, Rc = pose_components(positions, rotations)
+    d, _ = leg_vector(pc, Rc, columns(A), columns(B))
+    X, Y, s, hh = ujoint_xy(d, columns(U), columns(V), columns(W))
+    return leg_length(d), t1_angle(X, Y), t2_angle(s, hh)
 
 
 # --------------------------------------------------------------------------- forward model and Jacobians (arrays)
@@ -443,46 +464,36 @@ def linearise(
     joint = np.where(is_pass, 6 + idx, idx)
     A = np.concatenate([geometry.A, geometry.A_passive])[joint]
     B = np.concatenate([geometry.B, geometry.B_passive])[joint]
-    Rb = np.einsum("nij,mj->nmi", R, B)  # (N, m, 3)
-    d = p[:, None, :] + Rb - A[None]
-    rho = np.sqrt(np.einsum("nmi,nmi->nm", d, d))
-    n = d / rho[..., None]
+    pc, Rc = pose_components(p, R)
+    d, q = leg_vector(pc, Rc, columns(A), columns(B))  # components (N, m)
+    rho = leg_length(d)
     leg_idx = np.where(is_pass, 0, idx)
     U, V, W = geometry.U[leg_idx], geometry.V[leg_idx], geometry.W[leg_idx]
-    nu = np.einsum("nmi,mi->nm", n, U)
-    nv = np.einsum("nmi,mi->nm", n, V)
-    nw = np.einsum("nmi,mi->nm", n, W)
+    Uc, Vc, Wc = columns(U), columns(V), columns(W)
+    X, Y, s, hh = ujoint_xy(d, Uc, Vc, Wc)
     is_t1 = kind == _KIND_CODE["t1"]
     is_t2 = kind == _KIND_CODE["t2"]
     is_len = ~(is_t1 | is_t2)
     length_off = np.concatenate([geometry.length_offsets, geometry.passive_offsets])[joint]
     offset = np.where(is_t1, geometry.encoder_offsets[leg_idx, 0], np.where(is_t2, geometry.encoder_offsets[leg_idx, 1], length_off))
-    geo = np.where(is_len[None], rho, np.where(is_t1[None], np.arctan2(-nv, nw), np.arcsin(np.clip(nu, -1.0, 1.0))))
+    geo = np.where(is_len[None], rho, np.where(is_t1[None], t1_angle(X, Y), t2_angle(s, hh)))
     pred = geo - offset[None]
     if not (pose or params):
         return pred, None, None
-    # gradient of each reading with respect to d (base frame) and, for encoders, to n
-    c2sq = nv * nv + nw * nw  # cos^2 t2
-    g_n = np.zeros((N, m, 3))
-    if np.any(is_t1):
-        g1 = (-nw[..., None] * V[None] + nv[..., None] * W[None]) / c2sq[..., None]
-        g_n = np.where(is_t1[None, :, None], g1, g_n)
-    if np.any(is_t2):
-        g2 = (U[None] - nu[..., None] * n) / np.sqrt(c2sq)[..., None]
-        g_n = np.where(is_t2[None, :, None], g2, g_n)
-    g_d = np.where(is_len[None, :, None], n, g_n / rho[..., None])
+    # gradient of each reading with respect to d (base frame), per kind
+    g = [np.where(is_len[None], gl, np.where(is_t1[None], g1, g2)) for gl, g1, g2 in zip(length_gradient(d, rho), t1_gradient(X, Y, hh, Vc, Wc), t2_gradient(d, s, hh, rho, Uc))]
+    g_d = np.stack(g, axis=-1)  # (N, m, 3)
     Jp = None
     if pose:
-        Jp = np.empty((N, m, 6))
-        Jp[..., :3] = g_d
-        Jp[..., 3:] = np.cross(Rb, g_d)
+        Jp = np.stack(pose_row(g, q), axis=-1)
     Jg = None
     if params:
         pidx = _param_index(geometry)
         P = len(pidx)
         Jg = np.zeros((N, m, P))
         gb = np.einsum("nji,nmj->nmi", R, g_d)  # R^T g: platform-frame gradient
-        axis_grad = np.cross(g_n, n)  # dt / d(frame rotation), base frame
+        # dt / d(frame rotation), base frame: (rho g) x n = g x d (an encoder's gradient w.r.t. n is rho g)
+        axis_grad = np.cross(g_d, np.stack(d, axis=-1))
         for j in range(m):
             kname, leg = parse(lay.names[j])
             Jg[:, j, [pidx[f"a_{leg}.{c}"] for c in "xyz"]] = -g_d[:, j]

@@ -588,27 +588,27 @@ def newton(
     else:
         p = np.array(prior.position, dtype=float)
         R = prior.rotation.copy()
-    A, B = geometry.A, geometry.B
-    rho_m = np.array(o.L)
-    p0 = p.copy()
+    # the six lengths alone, on the kernel's sensor model: weighted residuals (L - rho) / sigma_L and
+    # rows (n, q x n) / sigma_L (the common weight leaves the Newton step unchanged)
+    ol = K.Obs(Measurement(o.L, {}, ()), 0)
+    pt: K.Vec = (float(p[0]), float(p[1]), float(p[2]))
+    Rt: K.Mat = tuple(float(x) for x in R.reshape(9))  # type: ignore[assignment]
+    p0 = pt
     outcome = "capped"
     J = np.eye(6)
     it = 0
     for it in range(1, max_iterations + 1):
-        q = B @ R.T
-        d = q + (p - A)
-        rho = np.sqrt(np.einsum("ij,ij->i", d, d))
-        n = d / rho[:, None]
-        J = np.concatenate((n, np.cross(q, n)), axis=1)
+        res, rows = K.linearise(C, ol, pt, Rt)
+        J = np.array(rows)
         try:
-            dx = np.linalg.solve(J, rho_m - rho)
+            dx = np.linalg.solve(J, np.array(res)).tolist()
         except np.linalg.LinAlgError:
             outcome = "singular"
             break
-        p = p + dx[:3]
-        R = np.array(K.rotate_left(float(dx[3]), float(dx[4]), float(dx[5]), tuple(R.reshape(9).tolist()))).reshape(3, 3)  # type: ignore[arg-type]
-        step = P.step_norm(float(dx[0]), float(dx[1]), float(dx[2]), float(dx[3]), float(dx[4]), float(dx[5]), C.ell)
-        if P.diverged(step, float(np.linalg.norm(p - p0)), tu):
+        pt = (pt[0] + dx[0], pt[1] + dx[1], pt[2] + dx[2])
+        Rt = K.rotate_left(dx[3], dx[4], dx[5], Rt)
+        step = P.step_norm(dx[0], dx[1], dx[2], dx[3], dx[4], dx[5], C.ell)
+        if P.diverged(step, math.sqrt((pt[0] - p0[0]) ** 2 + (pt[1] - p0[1]) ** 2 + (pt[2] - p0[2]) ** 2), tu):
             outcome = "diverged"
             break
         if step < tol:
@@ -625,8 +625,6 @@ def newton(
             "capped": f"capped: no convergence to {tol:g} m in {max_iterations} iterations",
         }[outcome]
         return Solution(None, status, "lengths_only", condition=cond, iterations=it, message=msg)
-    pt = (float(p[0]), float(p[1]), float(p[2]))
-    Rt = tuple(float(x) for x in R.reshape(9))
     pose = _eager_pose(pt, Rt)
     pt, Rt = pose_tuple(pose)
     res = K.residuals(C, o, pt, Rt)
