@@ -176,6 +176,13 @@ def plot_all(maps: dict[str, Any], sweep: dict[str, Any], out: Path, result: dic
     import matplotlib.pyplot as plt
 
     written: list[Path] = []
+
+    def save(fig: Any, path: Path) -> None:
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+
     g = maps["geometry"]
     ext_xy = [maps["xs"][0] * 1e3, maps["xs"][-1] * 1e3, maps["ys"][0] * 1e3, maps["ys"][-1] * 1e3]
     ext_rp = [math.degrees(maps["rs"][0]), math.degrees(maps["rs"][-1]), math.degrees(maps["ps"][0]), math.degrees(maps["ps"][-1])]
@@ -190,10 +197,7 @@ def plot_all(maps: dict[str, Any], sweep: dict[str, Any], out: Path, result: dic
             ax.set_ylabel(yl)
             ax.set_title(f"{g}: {name} runner-up margin, {maps['bits']} bits\n(red: margin = 3, the runner-up fits within the noise)", fontsize=9)
             path = out / f"{kind}_{name}.png"
-            fig.tight_layout()
-            fig.savefig(path, dpi=110)
-            plt.close(fig)
-            written.append(path)
+            save(fig, path)
     for name, e in maps["error_xy"].items():
         fig, ax = plt.subplots(figsize=(5.5, 4.5))
         im = ax.imshow(e * 1e6, origin="lower", extent=ext_xy, aspect="auto", cmap="magma")
@@ -202,10 +206,7 @@ def plot_all(maps: dict[str, Any], sweep: dict[str, Any], out: Path, result: dic
         ax.set_ylabel("y - y_home (mm)")
         ax.set_title(f"{g}: {name}, {maps['bits']} bits, position error", fontsize=9)
         path = out / f"error_xy_{name.replace(' ', '_')}.png"
-        fig.tight_layout()
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path)
+        save(fig, path)
     # Fig. 3 sweep
     fig, ax = plt.subplots(figsize=(6, 4.2))
     dys, mis = sweep["dys"], sweep["misfit"]
@@ -220,11 +221,8 @@ def plot_all(maps: dict[str, Any], sweep: dict[str, Any], out: Path, result: dic
     ax.set_ylabel("four_angles runner-up misfit (m)")
     ax.set_title("fig3-exception: where four sensors stop telling the twins apart", fontsize=9)
     ax.legend(fontsize=7)
-    fig.tight_layout()
     path = out / "fig3_sweep.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    written.append(path)
+    save(fig, path)
     if result is not None:
         rows = [r for r in result["rows"] if r["bits"] != "exact"]
         if rows:
@@ -240,9 +238,6 @@ def plot_all(maps: dict[str, Any], sweep: dict[str, Any], out: Path, result: dic
             ax.set_ylabel("median position error (um)")
             ax.set_title(f"{g}: position error vs encoder bit depth", fontsize=9)
             ax.legend(fontsize=6)
-            fig.tight_layout()
             path = out / "error_vs_bits.png"
-            fig.savefig(path, dpi=110)
-            plt.close(fig)
-            written.append(path)
+            save(fig, path)
     return written

@@ -106,17 +106,8 @@ def _unit(a: Array) -> Array:
 
 
 def _leg_point(C: K.Consts, i: int, rho: Array, t1: Array, t2: Array) -> Array:
-    """B_i = a_i + rho n(t1, t2) (M, 3), column by column in kernel.leg_point's order of operations."""
-    (ux, uy, uz), (vx, vy, vz), (wx, wy, wz), (ax, ay, az) = C.u[i], C.v[i], C.w[i], C.a[i]
-    s2, c2 = np.sin(t2), np.cos(t2)
-    s1, c1 = np.sin(t1), np.cos(t1)
-    k = rho * c2
-    m = rho * s2
-    out = np.empty((rho.shape[0], 3))
-    out[:, 0] = ax + m * ux + k * (c1 * wx - s1 * vx)
-    out[:, 1] = ay + m * uy + k * (c1 * wy - s1 * vy)
-    out[:, 2] = az + m * uz + k * (c1 * wz - s1 * vz)
-    return out
+    """B_i = a_i + rho n(t1, t2) (M, 3) (:func:`.sensors.joint_point`)."""
+    return np.stack(SM.joint_point(C.a[i], C.u[i], C.v[i], C.w[i], rho, np.cos(t1), np.sin(t1), np.cos(t2), np.sin(t2)), axis=1)
 
 
 def _rotate_left(d: Array, R: Array) -> Array:
@@ -243,6 +234,10 @@ def _measured(lay: _Layout, L: Array, P: Array, t1: Array, t2: Array) -> Array:
     return np.concatenate(cols, axis=1)
 
 
+_ENC_KIND = {1: "t1", 2: "t2"}
+"""_Layout.enc_cols' encoder code -> sensor kind."""
+
+
 def _predict_T(C: K.Consts, lay: _Layout, pT: Array, RT: Array, jac: bool, only: Array | None = None) -> tuple[Array, Array | None]:
     """Component-major prediction: pT (3, M), RT (3, 3, M) -> pred (n, M) and J (6, n, M).
 
@@ -287,10 +282,8 @@ def _predict_T(C: K.Consts, lay: _Layout, pT: Array, RT: Array, jac: bool, only:
             row += 1
             continue
         d, q, rho = legs[i]  # type: ignore[misc]
-        X, Y, s, hh = SM.ujoint_xy(d, C.u[i], C.v[i], C.w[i])
-        pred[row] = SM.t1_angle(X, Y) if kind == 1 else SM.t2_angle(s, hh)
+        pred[row], g = SM.encoder(_ENC_KIND[kind], d, rho, C.u[i], C.v[i], C.w[i], jac)
         if jac:
-            g = SM.t1_gradient(X, Y, hh, C.v[i], C.w[i]) if kind == 1 else SM.t2_gradient(d, s, hh, rho, C.u[i])
             J[:, row] = SM.pose_row(g, q)  # type: ignore[index]
         row += 1
     return pred, J
@@ -422,6 +415,19 @@ class _CF:
         self.roots_R: Array | None = None
 
 
+def _root_condition(ratio: Array, fail: np.ndarray, msg: np.ndarray, why: Any) -> Array:
+    """Condition 1 / sqrt(1 - ratio^2) of the root pairs acos(ratio) (inf at a double root); a live row
+    above methods.ROOT_COND_LIMIT becomes DEGENERATE with the message why(row, condition)."""
+    s = np.sqrt(np.maximum(0.0, 1.0 - ratio * ratio))
+    with np.errstate(divide="ignore"):
+        cond = np.where(s > 0, 1.0 / np.where(s > 0, s, 1.0), np.inf)
+    dg = (cond > Mth.ROOT_COND_LIMIT) & (fail == OK)
+    for r in np.nonzero(dg)[0]:
+        msg[r] = why(r, cond[r])
+    fail[dg] = DEGENERATE
+    return cond  # type: ignore[no-any-return]
+
+
 def _roots_b(C: K.Consts, pc: Mth.PairConsts, L: Array, Bi: Array, Bj: Array):  # type: ignore[no-untyped-def]
     """Vectorised :func:`methods._roots_about_axis`: returns p (M,2,3), R (M,2,3,3), k (M,), cond, fail, message."""
     M = Bi.shape[0]
@@ -492,13 +498,7 @@ def _roots_b(C: K.Consts, pc: Mth.PairConsts, L: Array, Bi: Array, Bj: Array):  
     ratio = ratios[best, ar_]
     # the angle base only for the chosen leg (one arctan2 instead of one per leg)
     base = np.where(skipped[best], 0.0, np.arctan2(Hs[best, ar_], Gs[best, ar_]) - chis[best])
-    s = np.sqrt(np.maximum(0.0, 1.0 - ratio * ratio))
-    with np.errstate(divide="ignore"):
-        cond = np.where(s > 0, 1.0 / np.where(s > 0, s, 1.0), np.inf)
-    dg = (cond > Mth.ROOT_COND_LIMIT) & (fail == OK)
-    for r in np.nonzero(dg)[0]:
-        msg[r] = f"the two roots about B_iB_j coincide (condition {cond[r]:.3g})"
-    fail[dg] = DEGENERATE
+    cond = _root_condition(ratio, fail, msg, lambda r, c: f"the two roots about B_iB_j coincide (condition {c:.3g})")
     half = np.arccos(np.clip(ratio, -1.0, 1.0))
     # R = [e, E2, E3] [f; g; h] with E2 = cos(phi) g + sin(phi) h, E3 = cos(phi) h - sin(phi) g, per element:
     # R_rc = e_r f_c + cos(phi) (g_r g_c + h_r h_c) + sin(phi) (h_r g_c - g_r h_c); p = Mid - R m.
@@ -624,13 +624,7 @@ def _cf_three(C: K.Consts, G: Geometry, lay: _Layout, L: Array, t1: Array, t2: A
         msg[r] = f"the circle of B{j + 1} does not meet the sphere about B{i + 1} (|c|/A = {abs(ratio[r]):.6g})"
     fail[far] = NO_SOLUTION
     ratio = np.clip(ratio, -1.0, 1.0)
-    s = np.sqrt(1.0 - ratio * ratio)
-    with np.errstate(divide="ignore"):
-        cond_cs = np.where(s > 0, 1.0 / np.where(s > 0, s, 1.0), np.inf)
-    tang = (cond_cs > Mth.ROOT_COND_LIMIT) & (fail == OK)
-    for r in np.nonzero(tang)[0]:
-        msg[r] = f"the circle of B{j + 1} is tangent to the sphere about B{i + 1} (condition {cond_cs[r]:.3g})"
-    fail[tang] = DEGENERATE
+    cond_cs = _root_condition(ratio, fail, msg, lambda r, c: f"the circle of B{j + 1} is tangent to the sphere about B{i + 1} (condition {c:.3g})")
     out.condition = np.where(zero, np.inf, np.where(far, np.nan, cond_cs))
     base = np.arctan2(qu, qw)
     half = np.arccos(ratio)
@@ -1020,14 +1014,10 @@ def _cs_half(t: Array) -> tuple[Array, Array]:
 
 
 def _leg_point_f(C: K.Consts, i: int, rho: Array, t1: Array, t2: Array) -> tuple[Array, Array, Array]:
-    """B_i = a_i + rho n(t1, t2) as three (M,) columns (kernel.leg_point)."""
-    (ux, uy, uz), (vx, vy, vz), (wx, wy, wz), (ax, ay, az) = C.u[i], C.v[i], C.w[i], C.a[i]
+    """B_i = a_i + rho n(t1, t2) as three (M,) columns (:func:`.sensors.joint_point`; cos and sin from tan(t / 2))."""
     c1, s1 = _cs_half(t1)
     c2, s2 = _cs_half(t2)
-    k = rho * c2
-    m = rho * s2
-    kc, ks = k * c1, k * s1
-    return ax + m * ux + kc * wx - ks * vx, ay + m * uy + kc * wy - ks * vy, az + m * uz + kc * wz - ks * vz
+    return SM.joint_point(C.a[i], C.u[i], C.v[i], C.w[i], rho, c1, s1, c2, s2)
 
 
 class _FastConsts:
@@ -1825,25 +1815,15 @@ def _ranges_b(C: K.Consts, L: Array, T1: Array, T2: Array, P: Array, has_t1: lis
     enc = [(T1[:, i], C.t1_range[i]) for i in range(6) if has_t1[i]] + [(T2[:, i], C.t2_range[i]) for i in range(6) if has_t2[i]]
     if not np.any(bad) and all(np.all((col >= lo_) & (col <= hi_)) for col, (lo_, hi_) in enc):
         return
-    for k in range(allL.shape[1]):
-        lo, hi = C.len_range[k]
-        out = ~((allL[:, k] >= lo) & (allL[:, k] <= hi)) & (fail == OK)
-        for r in np.nonzero(out)[0]:
-            msg[r] = f"{sensor_name('length' if k < 6 else 'passive', k + 1)} = {allL[r, k]:.9g} m is outside the leg's range [{lo:g}, {hi:g}] m"
-        fail[out] = NO_SOLUTION
+    cols = [(allL[:, k], sensor_name("length" if k < 6 else "passive", k + 1), C.len_range[k]) for k in range(allL.shape[1])]
     for i in range(6):
-        if has_t1[i]:
-            lo, hi = C.t1_range[i]
-            out = ~((T1[:, i] >= lo) & (T1[:, i] <= hi)) & (fail == OK)
-            for r in np.nonzero(out)[0]:
-                msg[r] = f"{sensor_name('t1', i + 1)} = {T1[r, i]:.9g} rad is outside the encoder range [{lo:g}, {hi:g}] rad"
-            fail[out] = NO_SOLUTION
-        if has_t2[i]:
-            lo, hi = C.t2_range[i]
-            out = ~((T2[:, i] >= lo) & (T2[:, i] <= hi)) & (fail == OK)
-            for r in np.nonzero(out)[0]:
-                msg[r] = f"{sensor_name('t2', i + 1)} = {T2[r, i]:.9g} rad is outside the encoder range [{lo:g}, {hi:g}] rad"
-            fail[out] = NO_SOLUTION
+        cols += [(T1[:, i], sensor_name("t1", i + 1), C.t1_range[i])] if has_t1[i] else []
+        cols += [(T2[:, i], sensor_name("t2", i + 1), C.t2_range[i])] if has_t2[i] else []
+    for col, nm, (lo, hi) in cols:  # in the order of solving._check_ranges: its first message wins
+        out = ~((col >= lo) & (col <= hi)) & (fail == OK)
+        for r in np.nonzero(out)[0]:
+            msg[r] = S.range_message(nm, float(col[r]), lo, hi)
+        fail[out] = NO_SOLUTION
 
 
 def _batch_newton(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, prior: Pose | tuple[Array, Array] | None, idx: np.ndarray, live: np.ndarray, fail: np.ndarray, msg: np.ndarray, cond: Array, out: BatchSolution, tu: SolverTuning) -> None:

@@ -23,7 +23,7 @@ import importlib
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from .sensors import name
+from .sensors import KINDS, LEGS, WORST_BASE, name
 
 # --------------------------------------------------------------------------- statuses
 
@@ -142,10 +142,9 @@ def check_method(name: str) -> str:
 
 
 def _worst_codes() -> dict[str, int]:
-    # 1..9 = L1..L9 (six actuated, three passive), 10 + i = t1_i, 20 + i = t2_i (leg i = 1..6), 0 = none
+    # per kind and leg, from the sensor model's table: L1..L9 = 1..9, t1_i = 10 + i, t2_i = 20 + i, 0 = none
     out = {"none": 0}
-    out.update({name("length" if k <= 6 else "passive", k): k for k in range(1, 10)})
-    out.update({name(e, i): base + i for e, base in (("t1", 10), ("t2", 20)) for i in range(1, 7)})
+    out.update({name(kind, leg): WORST_BASE[kind] + leg for kind in KINDS for leg in LEGS[kind]})
     return out
 
 

@@ -274,6 +274,15 @@ def _range(value: Any, source: str, key: str) -> tuple[float, float]:
     return lo, hi
 
 
+def _table(data: Mapping[str, Any], key: str, allowed: set[str], source: str) -> Mapping[str, Any]:
+    """The optional top-level table `key` of a geometry file ({} when absent), its keys checked."""
+    raw = data.get(key, {})
+    if not isinstance(raw, Mapping):
+        raise GeometryError("expected a table", file=source, key=key)
+    _check_keys(raw, allowed, source, f"{key}.")
+    return raw
+
+
 def _check_keys(table: Mapping[str, Any], allowed: set[str], source: str, where: str) -> None:
     unknown = sorted(set(table) - allowed)
     if unknown:
@@ -355,10 +364,7 @@ def _parse(data: Mapping[str, Any], source: str) -> Geometry:
                 raise GeometryError(f"legs {nx} and {ny} have coincident base and platform joints", file=source, key=f"leg[{ny}].base" if ny <= 6 else f"passive_leg[{ny - 6}].base")
 
     sensors = SensorModel()
-    raw_s = data.get("sensors", {})
-    if not isinstance(raw_s, Mapping):
-        raise GeometryError("expected a table", file=source, key="sensors")
-    _check_keys(raw_s, _SENSOR_KEYS, source, "sensors.")
+    raw_s = _table(data, "sensors", _SENSOR_KEYS, source)
     if raw_s:
         bits = raw_s.get("encoder_bits", 17)
         if isinstance(bits, bool) or not isinstance(bits, int) or not 4 <= bits <= 32:
@@ -373,20 +379,14 @@ def _parse(data: Mapping[str, Any], source: str) -> Geometry:
         )
 
     workspace = Workspace()
-    raw_w = data.get("workspace", {})
-    if not isinstance(raw_w, Mapping):
-        raise GeometryError("expected a table", file=source, key="workspace")
-    _check_keys(raw_w, _WORKSPACE_KEYS, source, "workspace.")
+    raw_w = _table(data, "workspace", _WORKSPACE_KEYS, source)
     if raw_w:
         workspace = Workspace(
             tuple(_vec(raw_w.get("position", list(workspace.position)), source, "workspace.position")),  # type: ignore[arg-type]
             tuple(_vec(raw_w.get("orientation", list(workspace.orientation)), source, "workspace.orientation")),  # type: ignore[arg-type]
         )
 
-    raw_h = data.get("home", {})
-    if not isinstance(raw_h, Mapping):
-        raise GeometryError("expected a table", file=source, key="home")
-    _check_keys(raw_h, _HOME_KEYS, source, "home.")
+    raw_h = _table(data, "home", _HOME_KEYS, source)
     home_p = _vec(raw_h.get("position", [0.0, 0.0, 0.0]), source, "home.position")
     q = raw_h.get("quaternion", [1.0, 0.0, 0.0, 0.0])
     if not isinstance(q, list) or len(q) != 4:

@@ -13,7 +13,7 @@ from .geometry import Geometry
 from .measurement import Measurement
 from .pose import Pose
 from .rotation import Array, quat_to_matrix
-from .sensors import leg_lengths, readings
+from .sensors import joint_point, leg_lengths, readings
 
 
 def _ik(geometry: Geometry, positions: Array, rotations: Array) -> dict[str, Array]:
@@ -58,4 +58,4 @@ def leg_direction(geometry: Geometry, leg: int, t1: float, t2: float) -> Array:
     n = sin(t2) u + cos(t2) (cos(t1) w - sin(t1) v).
     """
     lg = geometry.legs[leg - 1]
-    return np.sin(t2) * lg.u + np.cos(t2) * (np.cos(t1) * lg.w - np.sin(t1) * lg.v)
+    return np.array(joint_point((0.0, 0.0, 0.0), lg.u, lg.v, lg.w, 1.0, np.cos(t1), np.sin(t1), np.cos(t2), np.sin(t2)))

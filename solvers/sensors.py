@@ -58,6 +58,13 @@ KINDS = ("length", "passive", "t1", "t2")
 """Sensor kinds, in the order of the measurement layout (lengths, passive lengths, encoders)."""
 
 _KIND_CODE = {k: c for c, k in enumerate(KINDS)}
+
+WORST_BASE = {"length": 0, "passive": 0, "t1": 10, "t2": 20}
+"""Wire code of each kind's sensors in the DBC ``Worst`` signal: base + leg (L1..L9 = 1..9,
+t1_i = 10 + i, t2_i = 20 + i; 0 = none).  A new kind takes the next free decade."""
+
+LEGS = {"length": range(1, 7), "passive": range(7, 10), "t1": range(1, 7), "t2": range(1, 7)}
+"""The legs (numbers) a sensor of each kind can sit on."""
 _NAME_RE = re.compile(r"^(?:L([1-9])|(t[12])_([1-6]))$")
 
 
@@ -392,9 +399,30 @@ def t2_gradient(d: Comps, s: Any, hh: Any, rho: Any, u: Comps) -> tuple[Any, Any
     return k1 * u[0] - k2 * (d[0] - s * u[0]), k1 * u[1] - k2 * (d[1] - s * u[1]), k1 * u[2] - k2 * (d[2] - s * u[2])
 
 
+def encoder(kind: str, d: Comps, rho: Any, u: Comps, v: Comps, w: Comps, gradient: bool = True) -> tuple[Any, tuple[Any, Any, Any] | None]:
+    """(reading (rad), its gradient w.r.t. d or None) of a U-joint encoder of `kind` ("t1", "t2") on a leg of vector d."""
+    X, Y, s, hh = ujoint_xy(d, u, v, w)
+    if kind == "t1":
+        return t1_angle(X, Y), (t1_gradient(X, Y, hh, v, w) if gradient else None)
+    if kind == "t2":
+        return t2_angle(s, hh), (t2_gradient(d, s, hh, rho, u) if gradient else None)
+    raise ValueError(f"not an encoder kind: {kind!r}")
+
+
 def pose_row(g: Comps, q: Comps) -> tuple[Any, Any, Any, Any, Any, Any]:
     """Jacobian row w.r.t. (dp, dtheta) of a reading whose gradient w.r.t. d is g: (g, q x g), q = R b."""
     return g[0], g[1], g[2], q[1] * g[2] - q[2] * g[1], q[2] * g[0] - q[0] * g[2], q[0] * g[1] - q[1] * g[0]
+
+
+def joint_point(a: Comps, u: Comps, v: Comps, w: Comps, rho: Any, c1: Any, s1: Any, c2: Any, s2: Any) -> tuple[Any, Any, Any]:
+    """The platform joint B = a + rho n of a leg from its length and encoder angles (the encoders' model inverted).
+
+    n = sin t2 u + cos t2 (cos t1 w - sin t1 v) (unit, base frame); c1, s1, c2, s2 = cos and sin of
+    t1 and t2.  With a = 0 and rho = 1: the direction n itself.
+    """
+    k = rho * c2
+    m = rho * s2
+    return a[0] + m * u[0] + k * (c1 * w[0] - s1 * v[0]), a[1] + m * u[1] + k * (c1 * w[1] - s1 * v[1]), a[2] + m * u[2] + k * (c1 * w[2] - s1 * v[2])
 
 
 def _sqrt(x: Any) -> Any:

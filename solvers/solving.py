@@ -370,22 +370,26 @@ def _in_ranges(C: K.Consts, o: K.Obs) -> bool:
     return True
 
 
+def range_message(sensor: str, value: float, lo: float, hi: float) -> str:
+    """The NO_SOLUTION message of a reading outside its configured range [lo, hi] (m for a length, rad for an encoder)."""
+    if parse(sensor)[0] in ("length", "passive"):
+        return f"{sensor} = {value:.9g} m is outside the leg's range [{lo:g}, {hi:g}] m"
+    return f"{sensor} = {value:.9g} rad is outside the encoder range [{lo:g}, {hi:g}] rad"
+
+
 def _check_ranges(C: K.Consts, o: K.Obs) -> str:
+    """The message of the first reading outside its range (lengths, then encoders by leg), or ''."""
     for i, x in enumerate(list(o.L) + list(o.P)):
         lo, hi = C.len_range[i]
         if not lo <= x <= hi:
-            return f"{name('length' if i < 6 else 'passive', i + 1)} = {x:.9g} m is outside the leg's range [{lo:g}, {hi:g}] m"
+            return range_message(name("length" if i < 6 else "passive", i + 1), x, lo, hi)
     for i in range(6):
         e = o.enc[i]
         if e is None:
             continue
-        lo, hi = C.t1_range[i]
-        if not lo <= e[0] <= hi:
-            return f"{name('t1', i + 1)} = {e[0]:.9g} rad is outside the encoder range [{lo:g}, {hi:g}] rad"
-        if e[1] is not None:
-            lo, hi = C.t2_range[i]
-            if not lo <= e[1] <= hi:
-                return f"{name('t2', i + 1)} = {e[1]:.9g} rad is outside the encoder range [{lo:g}, {hi:g}] rad"
+        for kind, x, (lo, hi) in (("t1", e[0], C.t1_range[i]), ("t2", e[1], C.t2_range[i])):
+            if x is not None and not lo <= x <= hi:
+                return range_message(name(kind, i + 1), x, lo, hi)
     return ""
 
 
@@ -552,17 +556,8 @@ def check_prior(prior: Pose | None) -> None:
 # --------------------------------------------------------------------------- lengths_only
 
 
-def newton(
-    geometry: Geometry,
-    measurement: Measurement,
-    prior: Pose | None = None,
-    *,
-    tol: float | None = None,
-    max_iterations: int | None = None,
-    tuning: SolverTuning | None = None,
-    _C: K.Consts | None = None,
-    _o: K.Obs | None = None,
-) -> Solution:
+def newton(geometry: Geometry, measurement: Measurement, prior: Pose | None = None, *, tol: float | None = None, max_iterations: int | None = None,
+           tuning: SolverTuning | None = None, _C: K.Consts | None = None, _o: K.Obs | None = None) -> Solution:  # fmt: skip
     """lengths_only: Newton-Raphson on the six leg lengths (the classic baseline).
 
     prior: explicit warm start (default: geometry home pose).  Unknowns

@@ -21,14 +21,8 @@ from hexapose.solvers.pipeline import SolverTuning
 from hexapose.solvers.noise import NoiseModel, apply_noise_batch
 from hexapose.solvers.rotation import matrix_to_quat, rpy_to_matrix
 
-FITTED = {
-    "six_angles": ([0, 1, 2], []),
-    "four_angles": ([0, 1], []),
-    "three_angles": ([0], [1]),
-    "lengths_only": ([], []),
-    "passive_legs": ([], []),
-    "auto": ([0, 1, 2, 3], [4]),
-}
+# encoder columns (0-based legs) per method: (both encoders, t1 only)
+FITTED = {"six_angles": ([0, 1, 2], []), "four_angles": ([0, 1], []), "three_angles": ([0], [1]), "auto": ([0, 1, 2, 3], [4])}  # fmt: skip
 CASES = [(g, m) for g in ("general-6-6", "general-6-6-as-built", "fig3-exception") for m in ("six_angles", "four_angles", "three_angles", "lengths_only", "auto")]
 CASES += [("planar-9-leg", "passive_legs"), ("planar-9-leg", "auto"), ("planar-9-leg", "four_angles")]
 N = 600
@@ -56,7 +50,7 @@ def _gen() -> dict[str, np.ndarray]:
         f3 = apply_noise_batch(exact, NoiseModel.from_geometry(g, bias={"t1_1": 2e-2}), rng)
         parts = [exact, noisy, noisy, f1, f2, f3]
         rd = {k: np.concatenate([p[k][i * 100 : (i + 1) * 100] for i, p in enumerate(parts)]) for k in exact}
-        full, t1only = FITTED[method]
+        full, t1only = FITTED.get(method, ([], []))
         t1 = np.full((N, 6), np.nan)
         t2 = np.full((N, 6), np.nan)
         t1[:, full] = rd["t1"][:, full]
