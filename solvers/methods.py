@@ -19,7 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .kernel import Consts, Mat, Obs, Vec, leg_point
+from .kernel import Consts, Mat, Obs, Vec, leg_point, leg_vector
 from .codes import Reason
 from .sensors import name
 from .solution import Status
@@ -388,10 +388,7 @@ def _length_misfit(C: Consts, o: Obs, p: Vec, R: Mat, skip: tuple[int, ...]) -> 
     for k in range(6):
         if k in skip:
             continue
-        b, a = C.b[k], C.a[k]
-        dx = p[0] + R[0] * b[0] + R[1] * b[1] + R[2] * b[2] - a[0]
-        dy = p[1] + R[3] * b[0] + R[4] * b[1] + R[5] * b[2] - a[1]
-        dz = p[2] + R[6] * b[0] + R[7] * b[1] + R[8] * b[2] - a[2]
+        dx, dy, dz, _, _, _ = leg_vector(p, R, C.legc[k])
         s += (math.sqrt(dx * dx + dy * dy + dz * dz) - o.L[k]) ** 2
     return s
 
