@@ -1475,13 +1475,13 @@ def _newton_b(C: K.Consts, G: Geometry, lay: _Layout, meas: Array, p0: Array, R0
         R[a2] = _rotate_left(dx2[:, 3:], R[a2])
         step = _step_norm(C.ell, dx2)
         moved = np.sqrt(_dot(p[a2] - p0[a2], p[a2] - p0[a2]))
-        div = Pl.diverged(step, moved, tu)
+        div = Pl.diverged(step, moved, tu.newton_diverge)
         outcome[a2[div]] = 2
         outcome[a2[~div & (step < tol)]] = 1
     with np.errstate(all="ignore"):
         cond = np.linalg.cond(Jl)
     cond = np.where(outcome == 3, np.inf, cond)
-    outcome = np.where((outcome == 1) & Pl.singular(cond, tu), 3, outcome)
+    outcome = np.where((outcome == 1) & Pl.singular(cond, tu.newton_singular_cond), 3, outcome)
     return {"p": p, "R": R, "outcome": outcome, "iterations": its, "condition": cond}
 
 

@@ -31,6 +31,8 @@ import math
 import weakref
 from typing import Any, Sequence
 
+import numpy as np
+
 from .geometry import Geometry
 from .measurement import Measurement
 from .sensors import name
@@ -143,6 +145,122 @@ def chi2_threshold(dof: int, z: float = 4.753424) -> float:
         return 0.0
     k = float(dof)
     return k * (1.0 - 2.0 / (9.0 * k) + z * math.sqrt(2.0 / (9.0 * k))) ** 3
+
+
+# --------------------------------------------------------------------------- the decision rules
+#
+# (pipeline.py re-exports these; they live here so that mypyc compiles them with the single solve.)
+# Each rule of the pipeline written once, for one set (Python floats, as the single solve and the
+# four_angles tick pass them) and for many (numpy columns, as solve_batch passes them): the rules are
+# plain arithmetic and comparisons, and the few primitives that differ between the two (a
+# selection, a minimum, a square root) dispatch on the argument's type.  The flows of
+# :mod:`.solving` and :mod:`.batch` call them; neither writes a rule of its own.
+
+
+def _where(cond: Any, a: Any, b: Any) -> Any:
+    """a where cond, else b (np.where on arrays, a conditional expression on one value)."""
+    if isinstance(cond, np.ndarray):
+        return np.where(cond, a, b)
+    return a if cond else b
+
+
+def _minimum(a: Any, b: Any) -> Any:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.minimum(a, b)
+    return min(a, b)
+
+
+def _maximum(a: Any, b: Any) -> Any:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.maximum(a, b)
+    return max(a, b)
+
+
+def _sqrt(x: Any) -> Any:
+    return np.sqrt(x) if isinstance(x, np.ndarray) else math.sqrt(x)
+
+
+def _isfinite(x: Any) -> Any:
+    return np.isfinite(x) if isinstance(x, np.ndarray) else math.isfinite(x)
+
+
+def step_norm(d0: Any, d1: Any, d2: Any, d3: Any, d4: Any, d5: Any, ell: float) -> Any:
+    """Size (m) of a pose step (dp, dtheta): sqrt(|dp|^2 + ell^2 |dtheta|^2), ell the platform's length."""
+    return _sqrt(d0 * d0 + d1 * d1 + d2 * d2 + ell * ell * (d3 * d3 + d4 * d4 + d5 * d5))
+
+
+def branch_radius(separation: Any, max_move: float) -> Any:
+    """How far refinement may move a candidate (m): min(max_move, half the distance to the other candidate).
+
+    A lower bound of the separation (the position part alone) gives a lower
+    bound of the radius; it is exact wherever it reaches max_move.
+    """
+    return _minimum(max_move, 0.5 * separation)
+
+
+def score(rr: Any, chi2_lin: Any, step: Any, radius: Any) -> Any:
+    """A candidate's score: its linearised chi2 after one step, or its raw |r|^2 when that step leaves its branch."""
+    return _where(step > radius, rr, chi2_lin)
+
+
+def second_better(first: Any, second: Any) -> Any:
+    """Whether the second of two candidates ranks before the first: a strictly lower score (ties keep the first)."""
+    return second < first
+
+
+def ambiguous(runner_up: Any, dof: int, threshold: float) -> Any:
+    """The runner-up also fits within the noise: its score <= T(dof) (never with no redundancy)."""
+    return (dof > 0) & (runner_up <= threshold)
+
+
+def inconsistent(chi2: Any, dof: int, threshold: float) -> Any:
+    """The measurements disagree beyond the noise: chi2 > T(dof) (never with no redundancy)."""
+    return (dof > 0) & (chi2 > threshold)
+
+
+def cost(chi2: Any, dof: int) -> Any:
+    """chi2 / dof (about 1 when the data fit at the noise); with no redundancy 0 for an exact fit, else inf."""
+    if dof > 0:
+        return chi2 / dof
+    return _where(chi2 == 0, 0.0, math.inf)
+
+
+def refine_scale(shortest_length: Any) -> Any:
+    """rho_min (m) of the refinement's second-order stop test: the shortest measured leg, at least 1 mm."""
+    return _maximum(1e-3, shortest_length)
+
+
+def refine_converged(step: Any, rho_min: Any, tol: float) -> Any:
+    """Refinement stops when the step (m) or its second-order remainder step^2 / rho_min is below tol."""
+    return (step < tol) | (step * step / rho_min < tol)
+
+
+def left_branch(step: Any, moved: Any, radius: Any) -> Any:
+    """Refinement left its candidate's branch: a non-finite step, or moved (m) beyond the branch radius.
+
+    moved is the distance from the closed-form pose; the sum of the step
+    norms is an upper bound of it, so only a sum above the radius needs it.
+    """
+    return ~_isfinite(step) | (moved > radius) if isinstance(step, np.ndarray) else not math.isfinite(step) or moved > radius
+
+
+def largest_residual(res: Any) -> Any:
+    """Index of the largest |residual| (the first on ties), per row of an array: lengths_only's worst sensor."""
+    if isinstance(res, np.ndarray):
+        return np.argmax(np.abs(res), axis=-1)
+    return max(range(len(res)), key=lambda j: abs(res[j]))
+
+
+def diverged(step: Any, moved: Any, lim: float) -> Any:
+    """lengths_only: a non-finite step, or a step or total move above lim (m; SolverTuning.newton_diverge)."""
+    if isinstance(step, np.ndarray):
+        return ~np.isfinite(step) | (step > lim) | (moved > lim)
+    return not math.isfinite(step) or step > lim or moved > lim
+
+
+def singular(condition: Any, lim: float) -> Any:
+    """lengths_only: the final Jacobian's condition number is not below lim (SolverTuning.newton_singular_cond)."""
+    return ~(condition < lim) if isinstance(condition, np.ndarray) else not condition < lim
 
 
 # --------------------------------------------------------------------------- constants

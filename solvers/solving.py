@@ -67,7 +67,6 @@ from .pose import Pose
 from .codes import METHOD_CODES, METHOD_SPECS, METHODS, STATUS_CODES, Reason, method_spec
 from .sensors import name, parse, to_geometric
 from .errors import MeasurementError
-from . import pipeline as P
 from .pipeline import DEFAULT_TUNING, SolverTuning, diagnose
 from .solution import Solution, Status
 
@@ -123,7 +122,7 @@ def distance(C: K.Consts, a: tuple[K.Vec, K.Mat], b: tuple[K.Vec, K.Mat]) -> flo
 
 
 def _step_norm(C: K.Consts, dx: Sequence[float]) -> float:
-    return P.step_norm(dx[0], dx[1], dx[2], dx[3], dx[4], dx[5], C.ell)  # type: ignore[no-any-return]
+    return K.step_norm(dx[0], dx[1], dx[2], dx[3], dx[4], dx[5], C.ell)  # type: ignore[no-any-return]
 
 
 def _weights(C: K.Consts, o: K.Obs) -> list[float]:
@@ -169,7 +168,7 @@ def _refine(C: K.Consts, o: K.Obs, lin: "_Lin | _Raw", radius: float, max_iter: 
     p, R = lin.p, lin.R
     dx = lin.dx
     s = lin.step  # _step_norm(C, dx)
-    rho_min = P.refine_scale(min(o.L))
+    rho_min = K.refine_scale(min(o.L))
     it = 0
     acc = 0.0  # sum of step norms: an upper bound of the distance moved (triangle inequality)
     while dx is not None and it < max_iter:
@@ -178,9 +177,9 @@ def _refine(C: K.Consts, o: K.Obs, lin: "_Lin | _Raw", radius: float, max_iter: 
         it += 1
         acc += s
         # the distance moved only when the sum of the steps (its upper bound) passes the radius
-        if P.left_branch(s, distance(C, start, (p, R)) if acc > radius else 0.0, radius):
+        if K.left_branch(s, distance(C, start, (p, R)) if acc > radius else 0.0, radius):
             return start[0], start[1], it, False, f"refinement left the candidate's branch (moved more than {radius:.3g} m); closed-form pose kept"
-        if P.refine_converged(s, rho_min, tol):
+        if K.refine_converged(s, rho_min, tol):
             break
         nl = _Lin(C, o, p, R)
         dx, s = nl.dx, nl.step
@@ -233,7 +232,7 @@ def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, tu: SolverTuning, ensure_o
         # the best raw one (the first on ties) is linearised
         b = 0
         for k in range(1, len(raws)):
-            if P.second_better(raws[b].rr, raws[k].rr):  # type: ignore[union-attr]
+            if K.second_better(raws[b].rr, raws[k].rr):  # type: ignore[union-attr]
                 b = k
         raws[b] = None
     return [r if r is not None else _Lin(C, o, *cf.candidates[k]) for k, r in enumerate(raws)]
@@ -249,16 +248,16 @@ def _radius2(C: K.Consts, a: tuple[K.Vec, K.Mat], b: tuple[K.Vec, K.Mat], max_mo
     dp = math.sqrt((p0[0] - p1[0]) ** 2 + (p0[1] - p1[1]) ** 2 + (p0[2] - p1[2]) ** 2)
     # |dp| is a lower bound of the distance: skip the rotation angle when it already decides
     sep = dp if dp >= 2 * max_move else distance(C, a, b)
-    return P.branch_radius(sep, max_move)  # type: ignore[no-any-return]
+    return K.branch_radius(sep, max_move)  # type: ignore[no-any-return]
 
 
 def _pick_root(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, pair: list[tuple[K.Vec, K.Mat]], tu: SolverTuning) -> "_Lin | _Raw":
     """three_angles: of the two rotation roots found for one B_j, the one with the better weighted score."""
     two = _gated(C, o, Mth.ClosedForm(list(pair), cf.used, cf.condition), tu, ensure_one=False)
     rad = _radius2(C, pair[0], pair[1], tu.max_move)
-    s0 = P.score(two[0].rr, two[0].chi2_lin, two[0].step, rad)
-    s1 = P.score(two[1].rr, two[1].chi2_lin, two[1].step, rad)
-    return two[1] if P.second_better(s0, s1) else two[0]
+    s0 = K.score(two[0].rr, two[0].chi2_lin, two[0].step, rad)
+    s1 = K.score(two[1].rr, two[1].chi2_lin, two[1].step, rad)
+    return two[1] if K.second_better(s0, s1) else two[0]
 
 
 # --------------------------------------------------------------------------- method choice
@@ -471,7 +470,7 @@ def select(C: K.Consts, o: K.Obs, method: str, cf: Mth.ClosedForm, refine: bool,
             # every root is far off (a faulty sensor): linearise the best raw one (the first on ties) so that it can be refined
             b = 0
             for k in range(1, len(lins)):
-                if P.second_better(lins[b].rr, lins[k].rr):
+                if K.second_better(lins[b].rr, lins[k].rr):
                     b = k
             lins[b] = _Lin(C, o, lins[b].p, lins[b].R)
     elif len(cf.candidates) == 1:
@@ -486,21 +485,21 @@ def select(C: K.Consts, o: K.Obs, method: str, cf: Mth.ClosedForm, refine: bool,
         l0, l1 = lins
         r = _radius2(C, (l0.p, l0.R), (l1.p, l1.R), max_move)
         radii = [r, r]
-        l0.score = P.score(l0.rr, l0.chi2_lin, l0.step, r)
-        l1.score = P.score(l1.rr, l1.chi2_lin, l1.step, r)
-        order = [1, 0] if P.second_better(l0.score, l1.score) else [0, 1]  # what sorted() gives for two
+        l0.score = K.score(l0.rr, l0.chi2_lin, l0.step, r)
+        l1.score = K.score(l1.rr, l1.chi2_lin, l1.step, r)
+        order = [1, 0] if K.second_better(l0.score, l1.score) else [0, 1]  # what sorted() gives for two
     else:
         radii = [max_move] * n
         for a in range(n):
             sep = min(distance(C, (lins[a].p, lins[a].R), (lins[b].p, lins[b].R)) for b in range(n) if b != a)
-            radii[a] = P.branch_radius(sep, max_move)
+            radii[a] = K.branch_radius(sep, max_move)
         for a in range(n):
-            lins[a].score = P.score(lins[a].rr, lins[a].chi2_lin, lins[a].step, radii[a])
+            lins[a].score = K.score(lins[a].rr, lins[a].chi2_lin, lins[a].step, radii[a])
         order = sorted(range(n), key=lambda k: lins[k].score)
     dof = o.n - 6
     T = tu.threshold(dof)
     best = lins[order[0]]
-    ambiguous = n > 1 and P.ambiguous(lins[order[1]].score, dof, T)
+    ambiguous = n > 1 and K.ambiguous(lins[order[1]].score, dof, T)
     w = _weights(C, o)
     message = ""
     if refine:
@@ -513,9 +512,9 @@ def select(C: K.Consts, o: K.Obs, method: str, cf: Mth.ClosedForm, refine: bool,
         p, R, its, kept = best.p, best.R, 0, False
         chi2 = best.chi2_lin
         residuals = {nm: best.res[k] / w[k] for k, nm in enumerate(o.names) if nm not in cf.used}
-    inconsistent = P.inconsistent(chi2, dof, T)
+    inconsistent = K.inconsistent(chi2, dof, T)
     pose = make_pose(p, R)
-    cost = P.cost(chi2, dof)
+    cost = K.cost(chi2, dof)
     cands = [pose]
     for k in order[1:]:
         lk = lins[k]
@@ -602,15 +601,15 @@ def newton(geometry: Geometry, measurement: Measurement, prior: Pose | None = No
             break
         pt = (pt[0] + dx[0], pt[1] + dx[1], pt[2] + dx[2])
         Rt = K.rotate_left(dx[3], dx[4], dx[5], Rt)
-        step = P.step_norm(dx[0], dx[1], dx[2], dx[3], dx[4], dx[5], C.ell)
-        if P.diverged(step, math.sqrt((pt[0] - p0[0]) ** 2 + (pt[1] - p0[1]) ** 2 + (pt[2] - p0[2]) ** 2), tu):
+        step = K.step_norm(dx[0], dx[1], dx[2], dx[3], dx[4], dx[5], C.ell)
+        if K.diverged(step, math.sqrt((pt[0] - p0[0]) ** 2 + (pt[1] - p0[1]) ** 2 + (pt[2] - p0[2]) ** 2), tu.newton_diverge):
             outcome = "diverged"
             break
         if step < tol:
             outcome = "converged"
             break
     cond = float(np.linalg.cond(J)) if outcome != "singular" else math.inf
-    if outcome == "converged" and P.singular(cond, tu):
+    if outcome == "converged" and K.singular(cond, tu.newton_singular_cond):
         outcome = "singular"
     if outcome != "converged":
         status = Status.DEGENERATE if outcome == "singular" else Status.NO_SOLUTION
@@ -631,12 +630,12 @@ def newton(geometry: Geometry, measurement: Measurement, prior: Pose | None = No
     status = Status.UNIQUE
     worst = None
     msg = f"converged in {it} iterations"
-    if P.inconsistent(chi2, dof, T):
+    if K.inconsistent(chi2, dof, T):
         status = Status.INCONSISTENT
-        k = 6 + P.largest_residual(res[6:])
+        k = 6 + K.largest_residual(res[6:])
         worst = o.names[k]
         msg += f"; the sensors Newton did not use disagree (chi2 {chi2:.4g} > {T:.4g}, worst {worst}): another assembly mode or a faulty sensor"
     elif dof == 0:
         msg += " (assembly mode not verifiable from lengths alone)"
-    cost = P.cost(chi2, dof)
+    cost = K.cost(chi2, dof)
     return Solution(pose, status, "lengths_only", (pose,), residuals, cost, cond, it, False, worst, msg)

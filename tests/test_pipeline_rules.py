@@ -37,8 +37,8 @@ RULES = [
     ("refine_converged", lambda a, b: P.refine_converged(a, b + 1e-3, 1e-9), 2),
     ("left_branch", lambda a, b, c: P.left_branch(a, b, c), 3),
     ("step_norm", lambda a, b, c, d, e, f: P.step_norm(a, b, c, d, e, f, 0.3), 6),
-    ("diverged", lambda a, b: P.diverged(a, b, DEFAULT_TUNING), 2),
-    ("singular", lambda a: P.singular(a * 1e12, DEFAULT_TUNING), 1),
+    ("diverged", lambda a, b: P.diverged(a, b, DEFAULT_TUNING.newton_diverge), 2),
+    ("singular", lambda a: P.singular(a * 1e12, DEFAULT_TUNING.newton_singular_cond), 1),
 ]
 
 
