@@ -334,8 +334,9 @@ def parameter_delta(reference: Geometry, geometry: Geometry) -> Array:
 # array form below (:func:`linearise`) on (N, m) blocks, the inverse kinematics (:mod:`.ik`) on
 # (N, 6).  The per-tick form on floats, compiled ahead of time, is :func:`.kernel.linearise`.
 
-Comps = Sequence[Any]
-"""A vector (3) or a row-major rotation (9) as components, each a float or an array."""
+Comps = Any
+"""A vector (3) or a row-major rotation (9) as components, each a float or an array: a tuple or list
+of them, or an array whose first axis is the component."""
 
 
 def leg_vector(p: Comps, R: Comps, a: Comps, b: Comps) -> tuple[tuple[Any, Any, Any], tuple[Any, Any, Any]]:

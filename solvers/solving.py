@@ -386,9 +386,10 @@ def _check_ranges(C: K.Consts, o: K.Obs) -> str:
         e = o.enc[i]
         if e is None:
             continue
-        for kind, x, (lo, hi) in (("t1", e[0], C.t1_range[i]), ("t2", e[1], C.t2_range[i])):
-            if x is not None and not lo <= x <= hi:
-                return range_message(name(kind, i + 1), x, lo, hi)
+        checks: tuple[tuple[str, float | None, tuple[float, float]], ...] = (("t1", e[0], C.t1_range[i]), ("t2", e[1], C.t2_range[i]))
+        for kind, y, (lo, hi) in checks:
+            if y is not None and not lo <= y <= hi:
+                return range_message(name(kind, i + 1), y, lo, hi)
     return ""
 
 
