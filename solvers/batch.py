@@ -1014,10 +1014,14 @@ def _cs_half(t: Array) -> tuple[Array, Array]:
 
 
 def _leg_point_f(C: K.Consts, i: int, rho: Array, t1: Array, t2: Array) -> tuple[Array, Array, Array]:
-    """B_i = a_i + rho n(t1, t2) as three (M,) columns (:func:`.sensors.joint_point`; cos and sin from tan(t / 2))."""
+    """B_i = a_i + rho n(t1, t2) as three (M,) columns (kernel.leg_point)."""
+    (ux, uy, uz), (vx, vy, vz), (wx, wy, wz), (ax, ay, az) = C.u[i], C.v[i], C.w[i], C.a[i]
     c1, s1 = _cs_half(t1)
     c2, s2 = _cs_half(t2)
-    return SM.joint_point(C.a[i], C.u[i], C.v[i], C.w[i], rho, c1, s1, c2, s2)
+    k = rho * c2
+    m = rho * s2
+    kc, ks = k * c1, k * s1
+    return ax + m * ux + kc * wx - ks * vx, ay + m * uy + kc * wy - ks * vy, az + m * uz + kc * wz - ks * vz
 
 
 class _FastConsts:
@@ -1120,29 +1124,56 @@ def _lin_s(C: K.Consts, fc: _FastConsts, meas: Array, X: Array, full: bool = Tru
     """
     K_ = X.shape[1]
     wL, wE = C.wL, C.wE
-    # the sensor model (sensors.py) on the six legs stacked: every component (6, K)
-    d, q = SM.leg_vector(X[:3], X[3:], fc.A, fc.B)
-    rho = SM.leg_length(d)
+    R = X[3:].reshape(3, 3, K_)
+    Bx, By, Bz = fc.B[0], fc.B[1], fc.B[2]
+    q = np.empty((3, 6, K_))
+    for r in range(3):
+        qr = q[r]
+        np.multiply(R[r, 0], Bx, out=qr)
+        qr += R[r, 1] * By
+        qr += R[r, 2] * Bz
+    d = q + X[:3, None, :]
+    d -= fc.A
+    rho = d[0] * d[0]
+    rho += d[1] * d[1]
+    rho += d[2] * d[2]
+    np.sqrt(rho, out=rho)
     res = np.empty((10, K_))
     np.subtract(meas[:6], rho, out=res[:6])
     res[:6] *= wL
     e = fc.legs
-    de, qe, rhoe = [c[e] for c in d], [c[e] for c in q], rho[e]  # the two encoder legs, (2, K)
-    Xe, Y, s, hh = SM.ujoint_xy(de, fc.U, fc.V, fc.W)
-    res[6:8] = _wrap(meas[6:8] - SM.t1_angle(Xe, Y))
+    de, qe, rhoe = d[:, e], q[:, e], rho[e]
+    U, V, W = fc.U, fc.V, fc.W
+    Xe = de[0] * W[0] + de[1] * W[1] + de[2] * W[2]
+    Y = de[0] * V[0] + de[1] * V[1] + de[2] * V[2]
+    np.negative(Y, out=Y)
+    hh = Xe * Xe + Y * Y
+    np.maximum(hh, 1e-300, out=hh)
+    t = np.subtract(meas[6:8], np.arctan2(Y, Xe))
+    res[6:8] = _wrap(t)
     res[6:8] *= wE
-    np.subtract(meas[8:10], SM.t2_angle(s, hh), out=res[8:10])
+    s = de[0] * U[0] + de[1] * U[1] + de[2] * U[2]
+    h = np.sqrt(hh)
+    np.subtract(meas[8:10], np.arctan2(s, h), out=res[8:10])
     res[8:10] *= wE
     if not full:
         return {"res": res}
     J = np.empty((6, 10, K_))
-    for rows, g, q_, w in (
-        (slice(0, 6), SM.length_gradient(d, rho), q, wL),
-        (slice(6, 8), SM.t1_gradient(Xe, Y, hh, fc.V, fc.W), qe, wE),
-        (slice(8, 10), SM.t2_gradient(de, s, hh, rhoe, fc.U), qe, wE),
-    ):
-        for a, col in enumerate(SM.pose_row(g, q_)):
-            np.multiply(col, w, out=J[a, rows])
+    np.multiply(d, wL / rho, out=J[:3, :6])
+    k = -wE / hh
+    np.multiply(Xe * V + Y * W, k, out=J[:3, 6:8])
+    r2 = rhoe * rhoe
+    k1 = wE * h / r2
+    k2 = wE * s / (h * r2)
+    np.subtract(k1 * U, k2 * (de - s * U), out=J[:3, 8:10])
+    # rotation columns: lever arm q x the translation column, the six legs, then the four encoders
+    # (t1 and t2 rows of legs i, j as a (2, 2, K) view against q of legs i, j)
+    for a, (u_, v_) in ((3, (1, 2)), (4, (2, 0)), (5, (0, 1))):
+        np.multiply(q[u_], J[v_, :6], out=J[a, :6])
+        J[a, :6] -= q[v_] * J[u_, :6]
+        e4 = J[a, 6:].reshape(2, 2, K_)
+        np.multiply(qe[u_], J[v_, 6:].reshape(2, 2, K_), out=e4)
+        e4 -= qe[v_] * J[u_, 6:].reshape(2, 2, K_)
     del q, d, qe, de  # cache-warm memory for the normal equations
     # normal equations: upper triangle packed by rows (N[a, a:] = Np[_UP[a]:_UP[a] + 6 - a]), one einsum per row
     N = np.empty((21, K_))
@@ -1302,14 +1333,27 @@ def _fast_four(C: K.Consts, lay: _Layout, i: int, j: int, L: Array, T1: Array, T
     # --- gate (solving._gated): the lengths the closed form did not use, (no, 2, M) at once
     Lmax = np.maximum(np.maximum(Lc[0], Lc[1]), np.maximum(np.maximum(Lc[2], Lc[3]), np.maximum(Lc[4], Lc[5])))
     lim = tu.gate_limits(cond, Lmax, 1.0 / C.wL, 1.0 / C.wE)[0] * C.wL  # on weighted length residuals
-    dd = SM.leg_length(SM.leg_vector(X2[:3], X2[3:], fc.Ak4, fc.Bk4)[0])  # (no, 2, M)
-    rk = rho[:, None, :] - dd
+    Bk = fc.Bk4
+    dd = None
+    for r in range(3):
+        q = X2[3 + 3 * r] * Bk[0]
+        q += X2[4 + 3 * r] * Bk[1]
+        q += X2[5 + 3 * r] * Bk[2]
+        q += X2[r]
+        q -= fc.Ak4[r]
+        q *= q
+        if dd is None:
+            dd = q
+        else:
+            dd += q
+    np.sqrt(dd, out=dd)
+    rk = rho[:, None, :] - dd  # (no, 2, M)
     rk *= C.wL
     rk[:, :, :] *= (kbest != fc.ks[:, None])[:, None, :]  # the leg the closed form used: residual 0
     gated = np.any(np.abs(rk) > lim, axis=0)
     rk *= rk
     rr = rk.sum(axis=0)
-    del dd, rk
+    del dd, rk, q
     ga, gb = gated[0], gated[1]
     rra, rrb = rr[0], rr[1]
     both = ga & gb
@@ -1590,6 +1634,8 @@ def solve_batch(
         out.residual_names = lay0.names  # type: ignore[attr-defined]
     args = (C, geometry, L, T1, T2, P, h1, h2, npg, method, legs, refine, max_iterations, tol, tu, prior, res_arr, out)
     nt = _threads(threads, len(chunks))
+    if N > CHUNK:
+        _settle_allocator()
     # numpy releases the GIL inside its ufunc loops: chunks solve in parallel.  Each chunk
     # writes only its own rows of `out`, and a row's result depends on its own data only,
     # so the results are the same whatever the thread count.
@@ -1611,6 +1657,20 @@ def solve_batch(
     if res_arr is not None:
         out.residuals = res_arr  # type: ignore[attr-defined]
     return out
+
+
+def _settle_allocator() -> None:
+    """Free one large untouched block, so that the chunks' temporaries stay in the heap whatever came before.
+
+    glibc's malloc serves blocks above its mmap threshold with mmap and returns free heap above twice
+    that threshold to the system; both thresholds rise to the size of the largest mmap'ed block
+    freed so far (up to 32 MB).  The chunks allocate and free temporaries of a few MB each: with a
+    low threshold (a caller that never freed a large block) every chunk faults its pages in again
+    (measured: 10x the page faults and 0.6x the throughput of the four_angles fast path).  The
+    block is never written, so this costs an mmap and a munmap.
+    """
+    block = np.empty(24 << 20, dtype=np.uint8)
+    del block
 
 
 def _check_prior_b(prior: Pose | tuple[Array, Array] | None) -> None:
