@@ -21,9 +21,16 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from . import kernel as K
+from .kernel import (  # the decision rules, re-exported (see below)
+    ambiguous, branch_radius, cost, diverged, inconsistent, largest_residual, left_branch, refine_converged, refine_scale,
+    score, second_better, singular, step_norm,
+)
 from .rotation import Array
 
-__all__ = ["DEFAULT_TUNING", "Diagnosis", "SolverTuning", "diagnose"]
+__all__ = [
+    "DEFAULT_TUNING", "Diagnosis", "SolverTuning", "ambiguous", "branch_radius", "cost", "diagnose", "diverged", "inconsistent",
+    "largest_residual", "left_branch", "refine_converged", "refine_scale", "score", "second_better", "singular", "step_norm",
+]  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -110,6 +117,10 @@ DEFAULT_TUNING = SolverTuning()
 """The shipped constants."""
 
 
+# The decision rules (score, ranking, branch radius and guard, the tests, the cost, the refinement's
+# stop test, the step norm, Newton's outcomes) are defined in kernel.py, on floats and numpy columns
+# alike, so that mypyc compiles them with the single solve's path; they are this module's API too.
+
 # --------------------------------------------------------------------------- diagnosis
 
 
@@ -147,7 +158,7 @@ def _fit(C: K.Consts, o: K.Obs, p: K.Vec, R: K.Mat, drop: int | None, iters: int
             return p, R, res, rows, chol
         p = (p[0] + dx[0], p[1] + dx[1], p[2] + dx[2])
         R = K.rotate_left(dx[3], dx[4], dx[5], R)
-        step = math.sqrt(dx[0] ** 2 + dx[1] ** 2 + dx[2] ** 2 + C.ell**2 * (dx[3] ** 2 + dx[4] ** 2 + dx[5] ** 2))
+        step = K.step_norm(dx[0], dx[1], dx[2], dx[3], dx[4], dx[5], C.ell)
         if not math.isfinite(step) or step < 1e-13:
             break
     res, rows = K.linearise(C, o, p, R)

@@ -43,8 +43,9 @@ encoder_sigma.
 
 from __future__ import annotations
 
+import math
 import re
-from typing import Mapping, NamedTuple, Sequence
+from typing import Any, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -57,6 +58,13 @@ KINDS = ("length", "passive", "t1", "t2")
 """Sensor kinds, in the order of the measurement layout (lengths, passive lengths, encoders)."""
 
 _KIND_CODE = {k: c for c, k in enumerate(KINDS)}
+
+WORST_BASE = {"length": 0, "passive": 0, "t1": 10, "t2": 20}
+"""Wire code of each kind's sensors in the DBC ``Worst`` signal: base + leg (L1..L9 = 1..9,
+t1_i = 10 + i, t2_i = 20 + i; 0 = none).  A new kind takes the next free decade."""
+
+LEGS = {"length": range(1, 7), "passive": range(7, 10), "t1": range(1, 7), "t2": range(1, 7)}
+"""The legs (numbers) a sensor of each kind can sit on."""
 _NAME_RE = re.compile(r"^(?:L([1-9])|(t[12])_([1-6]))$")
 
 
@@ -318,7 +326,137 @@ def parameter_delta(reference: Geometry, geometry: Geometry) -> Array:
     return out
 
 
-# --------------------------------------------------------------------------- forward model and Jacobians
+# --------------------------------------------------------------------------- the sensor model on components
+#
+# The forward model and the pose-Jacobian rows written once, on components: a vector is three values,
+# a rotation nine (row-major), each value a float or an array (all broadcasting together).  The
+# solvers' column forms call these on (M,) columns or on stacks of legs (:mod:`.batch`), the
+# array form below (:func:`linearise`) on (N, m) blocks, the inverse kinematics (:mod:`.ik`) on
+# (N, 6).  The per-tick form on floats, compiled ahead of time, is :func:`.kernel.linearise`.
+
+Comps = Any
+"""A vector (3) or a row-major rotation (9) as components, each a float or an array: a tuple or list
+of them, or an array whose first axis is the component."""
+
+
+def leg_vector(p: Comps, R: Comps, a: Comps, b: Comps) -> tuple[tuple[Any, Any, Any], tuple[Any, Any, Any]]:
+    """(d, q) of a leg: q = R b (the platform joint's lever arm), d = p + R b - a (joint to joint), base frame, m.
+
+    p: platform position, a: base joint (base frame), b: platform joint (platform frame), R: platform to base.
+    """
+    qx = R[0] * b[0] + R[1] * b[1] + R[2] * b[2]
+    qy = R[3] * b[0] + R[4] * b[1] + R[5] * b[2]
+    qz = R[6] * b[0] + R[7] * b[1] + R[8] * b[2]
+    return (p[0] + qx - a[0], p[1] + qy - a[1], p[2] + qz - a[2]), (qx, qy, qz)
+
+
+def leg_length(d: Comps) -> Any:
+    """rho = |d| (m): the reading of a length sensor (before its offset)."""
+    return _sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+
+
+def ujoint_xy(d: Comps, u: Comps, v: Comps, w: Comps) -> tuple[Any, Any, Any, Any]:
+    """(X, Y, s, X^2 + Y^2) of leg vector d in its U-joint frame (u, v, w): X = d.w, Y = -d.v, s = d.u.
+
+    t1 = atan2(Y, X), t2 = atan2(s, sqrt(X^2 + Y^2)) (:func:`t1_angle`, :func:`t2_angle`); X^2 + Y^2 is kept
+    above 1e-300 so that the gradients stay finite at the singularity (|t2| = 90 deg).
+    """
+    X = d[0] * w[0] + d[1] * w[1] + d[2] * w[2]
+    Y = -(d[0] * v[0] + d[1] * v[1] + d[2] * v[2])
+    s = d[0] * u[0] + d[1] * u[1] + d[2] * u[2]
+    hh = X * X + Y * Y
+    hh = np.maximum(hh, 1e-300) if isinstance(hh, np.ndarray) else max(hh, 1e-300)
+    return X, Y, s, hh
+
+
+def t1_angle(X: Any, Y: Any) -> Any:
+    """t1 = atan2(Y, X) (rad), from :func:`ujoint_xy`."""
+    return np.arctan2(Y, X)
+
+
+def t2_angle(s: Any, hh: Any) -> Any:
+    """t2 = atan2(s, sqrt(X^2 + Y^2)) (rad), from :func:`ujoint_xy`."""
+    return np.arctan2(s, _sqrt(hh))
+
+
+def length_gradient(d: Comps, rho: Any) -> tuple[Any, Any, Any]:
+    """d rho / d d = n = d / rho (unit leg direction)."""
+    inv = 1.0 / rho
+    return d[0] * inv, d[1] * inv, d[2] * inv
+
+
+def t1_gradient(X: Any, Y: Any, hh: Any, v: Comps, w: Comps) -> tuple[Any, Any, Any]:
+    """d t1 / d d = -(X v + Y w) / (X^2 + Y^2)."""
+    k = -1.0 / hh
+    return k * (X * v[0] + Y * w[0]), k * (X * v[1] + Y * w[1]), k * (X * v[2] + Y * w[2])
+
+
+def t2_gradient(d: Comps, s: Any, hh: Any, rho: Any, u: Comps) -> tuple[Any, Any, Any]:
+    """d t2 / d d = (h u - (s / h) (d - s u)) / rho^2, h = sqrt(X^2 + Y^2)."""
+    h = _sqrt(hh)
+    r2 = rho * rho
+    k1 = h / r2
+    k2 = s / (h * r2)
+    return k1 * u[0] - k2 * (d[0] - s * u[0]), k1 * u[1] - k2 * (d[1] - s * u[1]), k1 * u[2] - k2 * (d[2] - s * u[2])
+
+
+def encoder(kind: str, d: Comps, rho: Any, u: Comps, v: Comps, w: Comps, gradient: bool = True) -> tuple[Any, tuple[Any, Any, Any] | None]:
+    """(reading (rad), its gradient w.r.t. d or None) of a U-joint encoder of `kind` ("t1", "t2") on a leg of vector d."""
+    X, Y, s, hh = ujoint_xy(d, u, v, w)
+    if kind == "t1":
+        return t1_angle(X, Y), (t1_gradient(X, Y, hh, v, w) if gradient else None)
+    if kind == "t2":
+        return t2_angle(s, hh), (t2_gradient(d, s, hh, rho, u) if gradient else None)
+    raise ValueError(f"not an encoder kind: {kind!r}")
+
+
+def pose_row(g: Comps, q: Comps) -> tuple[Any, Any, Any, Any, Any, Any]:
+    """Jacobian row w.r.t. (dp, dtheta) of a reading whose gradient w.r.t. d is g: (g, q x g), q = R b."""
+    return g[0], g[1], g[2], q[1] * g[2] - q[2] * g[1], q[2] * g[0] - q[0] * g[2], q[0] * g[1] - q[1] * g[0]
+
+
+def joint_point(a: Comps, u: Comps, v: Comps, w: Comps, rho: Any, c1: Any, s1: Any, c2: Any, s2: Any) -> tuple[Any, Any, Any]:
+    """The platform joint B = a + rho n of a leg from its length and encoder angles (the encoders' model inverted).
+
+    n = sin t2 u + cos t2 (cos t1 w - sin t1 v) (unit, base frame); c1, s1, c2, s2 = cos and sin of
+    t1 and t2.  With a = 0 and rho = 1: the direction n itself.
+    """
+    k = rho * c2
+    m = rho * s2
+    return a[0] + m * u[0] + k * (c1 * w[0] - s1 * v[0]), a[1] + m * u[1] + k * (c1 * w[1] - s1 * v[1]), a[2] + m * u[2] + k * (c1 * w[2] - s1 * v[2])
+
+
+def _sqrt(x: Any) -> Any:
+    return np.sqrt(x) if isinstance(x, np.ndarray) else math.sqrt(x)
+
+
+def pose_components(positions: Array, rotations: Array) -> tuple[list[Array], list[Array]]:
+    """N poses (N, 3), (N, 3, 3) as components (N, 1) that broadcast against (m,) per-sensor constants."""
+    p = np.asarray(positions, dtype=float).reshape(-1, 3)
+    R = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
+    return [p[:, k, None] for k in range(3)], [R[:, r, c, None] for r in range(3) for c in range(3)]
+
+
+def columns(V: Array) -> list[Array]:
+    """Per-sensor vectors (m, 3) as three (m,) components."""
+    return [V[:, k] for k in range(3)]
+
+
+def leg_lengths(A: Array, B: Array, positions: Array, rotations: Array) -> Array:
+    """(N, m) lengths rho of m legs (joints A, B (m, 3)) at N poses."""
+    pc, Rc = pose_components(positions, rotations)
+    return leg_length(leg_vector(pc, Rc, columns(A), columns(B))[0])  # type: ignore[no-any-return]
+
+
+def readings(A: Array, B: Array, U: Array, V: Array, W: Array, positions: Array, rotations: Array) -> tuple[Array, Array, Array]:
+    """(rho, t1, t2), each (N, m), of m legs (joints A, B and U-joint axes U, V, W, all (m, 3)) at N poses (the inverse kinematics)."""
+    pc, Rc = pose_components(positions, rotations)
+    d, _ = leg_vector(pc, Rc, columns(A), columns(B))
+    X, Y, s, hh = ujoint_xy(d, columns(U), columns(V), columns(W))
+    return leg_length(d), t1_angle(X, Y), t2_angle(s, hh)
+
+
+# --------------------------------------------------------------------------- forward model and Jacobians (arrays)
 
 
 def _as_rotations(rotations: Array) -> Array:
@@ -355,46 +493,36 @@ def linearise(
     joint = np.where(is_pass, 6 + idx, idx)
     A = np.concatenate([geometry.A, geometry.A_passive])[joint]
     B = np.concatenate([geometry.B, geometry.B_passive])[joint]
-    Rb = np.einsum("nij,mj->nmi", R, B)  # (N, m, 3)
-    d = p[:, None, :] + Rb - A[None]
-    rho = np.sqrt(np.einsum("nmi,nmi->nm", d, d))
-    n = d / rho[..., None]
+    pc, Rc = pose_components(p, R)
+    d, q = leg_vector(pc, Rc, columns(A), columns(B))  # components (N, m)
+    rho = leg_length(d)
     leg_idx = np.where(is_pass, 0, idx)
     U, V, W = geometry.U[leg_idx], geometry.V[leg_idx], geometry.W[leg_idx]
-    nu = np.einsum("nmi,mi->nm", n, U)
-    nv = np.einsum("nmi,mi->nm", n, V)
-    nw = np.einsum("nmi,mi->nm", n, W)
+    Uc, Vc, Wc = columns(U), columns(V), columns(W)
+    X, Y, s, hh = ujoint_xy(d, Uc, Vc, Wc)
     is_t1 = kind == _KIND_CODE["t1"]
     is_t2 = kind == _KIND_CODE["t2"]
     is_len = ~(is_t1 | is_t2)
     length_off = np.concatenate([geometry.length_offsets, geometry.passive_offsets])[joint]
     offset = np.where(is_t1, geometry.encoder_offsets[leg_idx, 0], np.where(is_t2, geometry.encoder_offsets[leg_idx, 1], length_off))
-    geo = np.where(is_len[None], rho, np.where(is_t1[None], np.arctan2(-nv, nw), np.arcsin(np.clip(nu, -1.0, 1.0))))
+    geo = np.where(is_len[None], rho, np.where(is_t1[None], t1_angle(X, Y), t2_angle(s, hh)))
     pred = geo - offset[None]
     if not (pose or params):
         return pred, None, None
-    # gradient of each reading with respect to d (base frame) and, for encoders, to n
-    c2sq = nv * nv + nw * nw  # cos^2 t2
-    g_n = np.zeros((N, m, 3))
-    if np.any(is_t1):
-        g1 = (-nw[..., None] * V[None] + nv[..., None] * W[None]) / c2sq[..., None]
-        g_n = np.where(is_t1[None, :, None], g1, g_n)
-    if np.any(is_t2):
-        g2 = (U[None] - nu[..., None] * n) / np.sqrt(c2sq)[..., None]
-        g_n = np.where(is_t2[None, :, None], g2, g_n)
-    g_d = np.where(is_len[None, :, None], n, g_n / rho[..., None])
+    # gradient of each reading with respect to d (base frame), per kind
+    g = [np.where(is_len[None], gl, np.where(is_t1[None], g1, g2)) for gl, g1, g2 in zip(length_gradient(d, rho), t1_gradient(X, Y, hh, Vc, Wc), t2_gradient(d, s, hh, rho, Uc))]
+    g_d = np.stack(g, axis=-1)  # (N, m, 3)
     Jp = None
     if pose:
-        Jp = np.empty((N, m, 6))
-        Jp[..., :3] = g_d
-        Jp[..., 3:] = np.cross(Rb, g_d)
+        Jp = np.stack(pose_row(g, q), axis=-1)
     Jg = None
     if params:
         pidx = _param_index(geometry)
         P = len(pidx)
         Jg = np.zeros((N, m, P))
         gb = np.einsum("nji,nmj->nmi", R, g_d)  # R^T g: platform-frame gradient
-        axis_grad = np.cross(g_n, n)  # dt / d(frame rotation), base frame
+        # dt / d(frame rotation), base frame: (rho g) x n = g x d (an encoder's gradient w.r.t. n is rho g)
+        axis_grad = np.cross(g_d, np.stack(d, axis=-1))
         for j in range(m):
             kname, leg = parse(lay.names[j])
             Jg[:, j, [pidx[f"a_{leg}.{c}"] for c in "xyz"]] = -g_d[:, j]
