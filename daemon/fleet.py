@@ -30,7 +30,8 @@ import numpy as np
 
 from hexapose.replay import format as fmt
 from hexapose.replay.info import log_info
-from hexapose.replay.logread import Log
+from hexapose.replay.logread import Log, message_bodies
+from hexapose.replay.scan import LogError
 from hexapose.solvers.errors import HexaposeError
 
 #: Length of a window of the residual level over time, s.
@@ -66,33 +67,31 @@ def _guard(fn: Callable[..., dict[str, Any]]) -> Callable[..., dict[str, Any]]:
 
 
 def _summary(path: str, gap_s: float = 0.1) -> dict[str, Any]:
-    """Machine, duration, statuses, drops, gaps, worst sensor and the residual level over time of one log."""
+    """Machine, duration, statuses, drops, gaps, worst sensor and the residual level over time of one log.
+
+    A compact log is summarised from its Ticks columns (numpy, chunk by chunk); a JSON log
+    from its solution records.  Both give the same figures for the same ticks (the compact
+    cost is a float32: the residual level agrees to about 1e-7)."""
     with Log(path) as log:
         info = log_info(log, gap_s=gap_s)
-        sols = log.json_messages(fmt.TOPIC_SOLUTION)
         machine = machine_of(log)
-    statuses = Counter(str(r.get("status")) for _, r in sols)
-    valid = sum(1 for _, r in sols if r.get("valid"))
-    worst = Counter(w for _, r in sols if (w := (r.get("solution") or {}).get("worst")))
-    # Residual level: the median of cost / dof (chi2 per degree of freedom) of fresh solves per window.
-    t0 = info["start_ns"]
-    levels: dict[int, list[float]] = {}
-    for t, r in sols:
-        sol = r.get("solution") or {}
-        cost = sol.get("cost")
-        res = sol.get("residuals") or {}
-        dof = max(1, len(res) - 6)
-        if r.get("fresh") and cost is not None and math.isfinite(float(cost)):
-            levels.setdefault(int((t - t0) / 1e9 // LEVEL_WINDOW_S), []).append(float(cost) / dof)
-    level = [{"t_s": k * LEVEL_WINDOW_S, "chi2_dof_median": float(np.median(v)), "solves": len(v)} for k, v in sorted(levels.items())]
+        t0 = info["start_ns"]
+        if log.is_compact(fmt.TOPIC_SOLUTION):
+            ticks = _TickTally(t0)
+            for cols in _tick_chunks(log):
+                ticks.add(cols)
+            tally = ticks.result()
+        else:
+            tally = _tally_records(log.json_messages(fmt.TOPIC_SOLUTION), t0)
+    worst: Counter[str] = tally["worst"]
     return {
         "machine": machine,
         "day": day_of(t0) if t0 else None,
         "start_ns": t0,
         "duration_s": info["duration_s"],
-        "ticks": len(sols),
-        "valid": valid,
-        "statuses": dict(statuses),
+        "ticks": tally["ticks"],
+        "valid": tally["valid"],
+        "statuses": dict(tally["statuses"]),
         "drops": info["drops"],
         "gaps": sum(g["count"] for g in info["gaps"].values()),
         "largest_gap_s": max((g["largest_s"] for g in info["gaps"].values()), default=0.0),
@@ -100,8 +99,96 @@ def _summary(path: str, gap_s: float = 0.1) -> dict[str, Any]:
         "bad_chunks": info["bad_chunks"],
         "worst_sensor": worst.most_common(1)[0][0] if worst else None,
         "worst_counts": dict(worst),
-        "residual_level": level,
+        "residual_level": tally["level"],
     }
+
+
+def _levels(windows: dict[int, list[np.ndarray]]) -> list[dict[str, Any]]:
+    """The residual level over time: per window of LEVEL_WINDOW_S, the median chi2 / dof of its fresh solves."""
+    out = []
+    for k in sorted(windows):
+        v = np.concatenate(windows[k])
+        out.append({"t_s": k * LEVEL_WINDOW_S, "chi2_dof_median": float(np.median(v)), "solves": int(len(v))})
+    return out
+
+
+def _tally_records(sols: list[tuple[int, dict[str, Any]]], t0: int) -> dict[str, Any]:
+    """Ticks, valid, statuses, worst-sensor counts and residual level of solution records (JSON logs)."""
+    statuses = Counter(str(r.get("status")) for _, r in sols)
+    valid = sum(1 for _, r in sols if r.get("valid"))
+    worst = Counter(w for _, r in sols if (w := (r.get("solution") or {}).get("worst")))
+    # Residual level: the median of cost / dof (chi2 per degree of freedom) of fresh solves per window.
+    windows: dict[int, list[float]] = {}
+    for t, r in sols:
+        sol = r.get("solution") or {}
+        cost = sol.get("cost")
+        dof = max(1, fmt.solution_dof(sol) or 0)
+        if r.get("fresh") and cost is not None and math.isfinite(float(cost)):
+            windows.setdefault(int((t - t0) / 1e9 // LEVEL_WINDOW_S), []).append(float(cost) / dof)
+    level = _levels({k: [np.asarray(v)] for k, v in windows.items()})
+    return {"ticks": len(sols), "valid": valid, "statuses": statuses, "worst": worst, "level": level}
+
+
+def _tick_chunks(log: Log) -> Iterator[dict[str, np.ndarray]]:
+    """The ticks of a compact /hexapose/solution as columns (:data:`fmt.TICK_COLUMNS`, either
+    layout), one dict per chunk in file order: memory for one chunk, whatever the log's length."""
+    cid = log.channel_id(fmt.TOPIC_SOLUTION)
+    if cid is None:
+        return
+    chunks = [c for c in log.scan.chunks if c.index.get(cid) is not None]
+    for c, data in log.scan.buffers(chunks):
+        blocks = []
+        for t, body in message_bodies(data, c.index[cid]):
+            try:
+                blocks.append(fmt.decode_ticks_block(body))  # copies: the chunk buffer is reused
+            except ValueError as exc:
+                raise LogError(f"{log.path}: chunk at {c.start}: malformed tick block at {t} ns: {exc}") from exc
+        if blocks:
+            yield {k: np.concatenate([b[k] for b in blocks]) for k, _ in fmt.TICK_COLUMNS}
+
+
+class _TickTally:
+    """What :func:`_tally_records` counts, from Ticks columns added chunk by chunk (numpy; no
+    record per tick).  Names of statuses and worst sensors keep the order of their first tick
+    (as a Counter of records does, so the two agree on ties)."""
+
+    def __init__(self, t0: int):
+        self.t0 = t0
+        self.ticks = self.valid = 0
+        self.statuses: Counter[str] = Counter()
+        self.worst: Counter[str] = Counter()
+        self.windows: dict[int, list[np.ndarray]] = {}
+
+    @staticmethod
+    def _count(into: Counter[str], codes: np.ndarray, names: dict[int, str]) -> None:
+        u, first, n = np.unique(codes, return_index=True, return_counts=True)
+        for i in np.argsort(first, kind="stable").tolist():
+            c = int(u[i])
+            into[names.get(c, str(c))] += int(n[i])
+
+    def add(self, cols: dict[str, np.ndarray]) -> None:
+        fl = cols["flags"]
+        self.ticks += len(fl)
+        self.valid += int(np.count_nonzero(fl & fmt.T_VALID))
+        self._count(self.statuses, cols["status_code"], fmt.STATUS_NAMES)
+        w = cols["worst"]
+        named = ((fl & fmt.T_SOLVED) != 0) & (w != fmt.NO_CODE)
+        if named.any():
+            self._count(self.worst, w[named], fmt.WORST_NAMES)
+        cost = cols["cost"].astype(np.float64)
+        ok = ((fl & fmt.T_FRESH) != 0) & np.isfinite(cost)  # cost is NaN where nothing was solved
+        if ok.any():
+            dof = cols["dof"][ok].astype(np.int64)
+            chi = cost[ok] / np.maximum(1, np.where(dof == fmt.NO_CODE, 0, dof))
+            win = (((cols["t_ns"][ok].astype(np.int64) - self.t0) / 1e9) // LEVEL_WINDOW_S).astype(np.int64)
+            order = np.argsort(win, kind="stable")
+            win, chi = win[order], chi[order]
+            cut = np.flatnonzero(np.diff(win)) + 1
+            for k, part in zip(win[np.r_[0, cut]].tolist(), np.split(chi, cut)):
+                self.windows.setdefault(k, []).append(part)
+
+    def result(self) -> dict[str, Any]:
+        return {"ticks": self.ticks, "valid": self.valid, "statuses": self.statuses, "worst": self.worst, "level": _levels(self.windows)}
 
 
 def _solve(path: str, geometry: str | None = None, method: str | None = None) -> dict[str, Any]:

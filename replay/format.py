@@ -30,10 +30,11 @@ import json
 import math
 import struct
 import time
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from hexapose.solvers.codes import WORST_CODES
 from hexapose.solvers.solution import METHOD_CODES, STATUS_CODES  # one table for DBC, logs and daemon
 
 #: Topic names (fixed: tools and tests rely on them).
@@ -367,8 +368,12 @@ def encode_tf(t_ns: int, position: Any, quaternion: Any) -> bytes:
 # (mcap-ros2-support, the mcap CLI) decode them into named arrays without any
 # hexapose code.  docs/log-format.md gives the layout byte by byte.
 
-#: Channel metadata value of LAYOUT_KEY in a compact log.
-COMPACT = "compact-1"
+#: Channel metadata value of LAYOUT_KEY in a compact log.  "compact-2" (since 0.3): the Ticks
+#: end with the solve's cost, dof and worst sensor; "compact-1" Ticks stop at age_ns (still read:
+#: their cost reads as NaN, dof and worst as NO_CODE).  The CanFrames are the same in both.
+COMPACT = "compact-2"
+#: Every compact layout the readers read.
+COMPACT_LAYOUTS = ("compact-1", "compact-2")
 #: Log time one block covers at most (ns); blocks also end at every chunk end (0.25 s).
 BLOCK_NS = 250_000_000
 #: /hexapose/platform_tf: at most one FrameTransform per this much log time (ns): 20 Hz for the 3D view.
@@ -403,6 +408,9 @@ uint8[] method          # six_angles=1 four_angles=2 three_angles=3 passive_legs
 uint32[] solve_ns       # time spent in the solve, ns; 4294967295: none
 int64[] latency_ns      # newest input frame receive -> pose sent, ns (t_ns - latency_ns = the set's newest receive time); INT64_MIN: none
 uint32[] age_ns         # age of the set at the tick, ns; 4294967295: none
+float32[] cost          # the solve's chi2 (weighted residual sum of squares, no unit); NaN: none
+uint8[] dof             # its degrees of freedom: measurements - 6 (at most 254); 255: none
+uint8[] worst           # the sensor the solver named worst: L1..L9 = 1..9, t1_i = 10 + i, t2_i = 20 + i; 255: none
 """
 
 #: Flag bits of a CanFrames element.
@@ -595,11 +603,27 @@ def decode_frames_block(buf: Any) -> dict[str, np.ndarray]:
     }
 
 
-#: Columns of a Ticks message: name, CDR element type.
-TICK_COLUMNS: tuple[tuple[str, str], ...] = (
+#: Columns of a compact-1 Ticks message: name, CDR element type.
+TICK_COLUMNS_1: tuple[tuple[str, str], ...] = (
     ("t_ns", "<u8"), ("tick", "<u4"), ("sample", "<i4"), ("status_code", "u1"), ("flags", "u1"),
     ("solver_status", "u1"), ("method", "u1"), ("solve_ns", "<u4"), ("latency_ns", "<i8"), ("age_ns", "<u4"),
 )
+#: The columns compact-2 adds after them (the solve's chi2, its degrees of freedom, the worst sensor).
+TICK_COLUMNS_2: tuple[tuple[str, str], ...] = (("cost", "<f4"), ("dof", "u1"), ("worst", "u1"))
+#: Columns of a Ticks message as written (compact-2) and as decoded from either layout.
+TICK_COLUMNS: tuple[tuple[str, str], ...] = TICK_COLUMNS_1 + TICK_COLUMNS_2
+
+WORST_NAMES = {v: k for k, v in WORST_CODES.items()}
+
+
+def solution_dof(sol: Mapping[str, Any]) -> int | None:
+    """Degrees of freedom of a solver result (``Solution.to_dict()``): its measurements minus the
+    pose's 6, from "dof" when the record carries it, else from its residuals; None when neither."""
+    d = sol.get("dof")
+    if isinstance(d, int):
+        return d
+    res = sol.get("residuals")
+    return len(res) - 6 if isinstance(res, Mapping) else None
 
 
 def _u32_ns(seconds: Any) -> int:
@@ -608,16 +632,28 @@ def _u32_ns(seconds: Any) -> int:
     return min(NO_U32 - 1, max(0, int(round(seconds * 1e9))))
 
 
-def tick_row(t_ns: int, record: Mapping[str, Any], set_ns: int | None = None) -> tuple[int, ...]:
-    """The Ticks row of one solution record (shape :data:`SOLUTION_SCHEMA`); `set_ns`: the set's
-    newest receive time (ns) when the tick solved a set, which makes latency_ns exact."""
+def tick_row(t_ns: int, record: Mapping[str, Any], set_ns: int | None = None) -> tuple[Any, ...]:
+    """The Ticks row (values of :data:`TICK_COLUMNS`, ints but the float cost) of one solution
+    record (shape :data:`SOLUTION_SCHEMA`); `set_ns`: the set's newest receive time (ns) when the
+    tick solved a set, which makes latency_ns exact.  cost, dof and worst come from the solver's
+    result in ``record["solution"]`` (its "cost", "residuals" or "dof", and "worst")."""
     sol = record.get("solution")
     fl = (T_VALID if record.get("valid") else 0) | (T_CONTINUITY if record.get("continuity") else 0) | (T_FRESH if record.get("fresh") else 0)
-    s_status = method = NO_CODE
+    s_status = method = dof = worst = NO_CODE
+    cost = math.nan
     if isinstance(sol, Mapping):
         fl |= T_SOLVED
         s_status = STATUS_CODES.get(str(sol.get("status")), NO_CODE)
         method = METHOD_CODES.get(str(sol.get("method")), NO_CODE)
+        c = sol.get("cost")
+        if isinstance(c, (int, float)):
+            cost = float(c)  # NaN stays NaN: no cost
+        d = solution_dof(sol)
+        if d is not None:
+            dof = min(NO_CODE - 1, max(0, d))
+        w = sol.get("worst")
+        if w:
+            worst = WORST_CODES.get(str(w), NO_CODE)  # a name outside the table is not kept
     sample = record.get("sample")
     if set_ns is not None:
         latency = int(t_ns) - int(set_ns)
@@ -630,26 +666,38 @@ def tick_row(t_ns: int, record: Mapping[str, Any], set_ns: int | None = None) ->
     return (
         int(t_ns), int(record.get("tick") or 0) & 0xFFFFFFFF, -1 if sample is None else int(sample), code & 0xFF, fl,
         s_status, method, _u32_ns(record.get("solve_time_s")), latency, _u32_ns(record.get("age_s")),
+        cost, dof, worst,
     )
 
 
-def encode_ticks_block(rows: list[tuple[int, ...]]) -> bytes:
-    """One Ticks message from :func:`tick_row` rows."""
+def encode_ticks_block(rows: Sequence[tuple[Any, ...]], columns: tuple[tuple[str, str], ...] = TICK_COLUMNS) -> bytes:
+    """One Ticks message from :func:`tick_row` rows (compact-2).  `columns`: TICK_COLUMNS_1 writes
+    a compact-1 message (the first ten values of each row), for tests of the old layout."""
     w = _Cdr()
-    cols = list(zip(*rows)) if rows else [()] * len(TICK_COLUMNS)
-    for (_name, dt), col in zip(TICK_COLUMNS, cols):
+    cols = list(zip(*rows)) if rows else [()] * len(columns)
+    for (_name, dt), col in zip(columns, cols):
         w.seq(np.asarray(col, dtype=np.dtype(dt).newbyteorder("=") if dt != "u1" else np.uint8), dt)
     return w.bytes()
 
 
 def decode_ticks_block(buf: Any) -> dict[str, np.ndarray]:
-    """Columns of one Ticks message (names of TICK_COLUMNS)."""
+    """Columns of one Ticks message of either layout, by the names of TICK_COLUMNS: a compact-1
+    message (nothing after age_ns) gives cost NaN and dof, worst NO_CODE."""
     r = _CdrReader(buf, TICKS_NAME)
     out: dict[str, np.ndarray] = {}
     n: int | None = None
-    for name, dt in TICK_COLUMNS:
+    for name, dt in TICK_COLUMNS_1:
         out[name] = r.seq(dt, n)
         n = len(out[name])
+    assert n is not None
+    r._align(4)
+    if r.base + r.pos + 4 <= len(r.buf):  # compact-2 (a writer may pad the end to 4 bytes: fewer than a length)
+        for name, dt in TICK_COLUMNS_2:
+            out[name] = r.seq(dt, n)
+    else:
+        out["cost"] = np.full(n, np.nan, np.float32)
+        out["dof"] = np.full(n, NO_CODE, np.uint8)
+        out["worst"] = np.full(n, NO_CODE, np.uint8)
     return out
 
 
@@ -661,7 +709,7 @@ def tick_records(cols: Mapping[str, np.ndarray]) -> list[tuple[int, dict[str, An
     """(t_ns, record) of decoded Ticks columns, in the shape of :data:`SOLUTION_SCHEMA` (no pose:
     the published pose is in the /can/tx frames and, per block, on /hexapose/platform_tf)."""
     out = []
-    for t, tick, sample, code, fl, ss, m, sv, lat, age in zip(*(cols[k].tolist() for k, _ in TICK_COLUMNS)):
+    for t, tick, sample, code, fl, ss, m, sv, lat, age, cost, dof, worst in zip(*(cols[k].tolist() for k, _ in TICK_COLUMNS)):
         rec: dict[str, Any] = {
             "timestamp": stamp(t), "tick": tick, "sample": None if sample < 0 else sample,
             "status": STATUS_NAMES.get(code, str(code)), "status_code": code,
@@ -671,7 +719,11 @@ def tick_records(cols: Mapping[str, np.ndarray]) -> list[tuple[int, dict[str, An
             "age_s": None if age == NO_U32 else age / 1e9,
         }
         if fl & T_SOLVED:
-            rec["solution"] = {"status": STATUS_NAMES.get(ss), "method": METHOD_NAMES.get(m), "pose": None}
+            rec["solution"] = {
+                "status": STATUS_NAMES.get(ss), "method": METHOD_NAMES.get(m), "pose": None,
+                "cost": cost if math.isfinite(cost) else None, "dof": None if dof == NO_CODE else dof,
+                "worst": None if worst == NO_CODE else WORST_NAMES.get(worst, str(worst)),
+            }
         out.append((t, rec))
     return out
 

@@ -16,7 +16,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Mapping
 
 import numpy as np
 
@@ -56,10 +56,15 @@ def trajectory(geometry: Geometry, n: int, rate: float, seed: int = 0) -> tuple[
     return pos, quats
 
 
-def samples(geometry: Geometry, codec: Any, n: int, rate: float, *, t0: float = 1.7e9, seed: int = 0, noise: bool = True) -> Iterator[Sample]:
+def samples(
+    geometry: Geometry, codec: Any, n: int, rate: float, *, t0: float = 1.7e9, seed: int = 0, noise: bool = True,
+    bias: Mapping[str, float] | None = None, bias_after_s: float = 0.0,
+) -> Iterator[Sample]:
     """n sampling instants at `rate` Hz starting at wall-clock `t0` (s): encoded input frames.
 
-    Frames of one instant are 20 us apart (a sensor node's burst)."""
+    Frames of one instant are 20 us apart (a sensor node's burst).  bias: offsets added to
+    readings (name -> m or rad, e.g. {"L3": 0.005}) from `bias_after_s` s on: a faulty
+    sensor, whose solves come out inconsistent with that sensor named worst."""
     pos, quats = trajectory(geometry, n, rate, seed)
     readings = to_readings(geometry, inverse_kinematics_batch(geometry, pos, quats))
     if noise:
@@ -72,6 +77,9 @@ def samples(geometry: Geometry, codec: Any, n: int, rate: float, *, t0: float = 
             values[f"L{7 + j}"] = float(readings["passive"][k, j])
         for leg, e in names_t:
             values[f"{e}_{leg}"] = float(readings[e][k, leg - 1])
+        if bias and k / rate >= bias_after_s:
+            for key, off in bias.items():
+                values[key] += off
         t = t0 + k / rate
         msgs = codec.encode_inputs(k % codec.sample_modulus, values, timestamp=t)
         for j, m in enumerate(msgs):
@@ -177,9 +185,12 @@ def make_log(
     seed: int = 0,
     fd: bool = False,
     solve_every: bool = True,
+    bias: Mapping[str, float] | None = None,
+    bias_after_s: float = 0.0,
     **recorder_kw: Any,
 ) -> tuple[Path, DaemonLike, list[Sample]]:
-    """Write one synthetic log into `directory`; returns (file, the daemon stand-in, the samples)."""
+    """Write one synthetic log into `directory`; returns (file, the daemon stand-in, the samples).
+    bias, bias_after_s: a faulty sensor (see :func:`samples`)."""
     from hexapose.dbc.codec import Codec
     from hexapose.solvers import example_path
 
@@ -195,7 +206,7 @@ def make_log(
     rec.start()
     out = []
     try:
-        for k, s in enumerate(samples(g, codec, n, rate, seed=seed)):
+        for k, s in enumerate(samples(g, codec, n, rate, seed=seed, bias=bias, bias_after_s=bias_after_s)):
             stand.feed(s)
             out.append(s)
             if not k & 255:
