@@ -69,7 +69,7 @@ def _guard(fn: Callable[..., dict[str, Any]]) -> Callable[..., dict[str, Any]]:
 def _summary(path: str, gap_s: float = 0.1) -> dict[str, Any]:
     """Machine, duration, statuses, drops, gaps, worst sensor and the residual level over time of one log.
 
-    A compact log is summarised from its Ticks columns (numpy, chunk by chunk); a JSON log
+    A compact log is summarised from its Ticks columns (numpy, a batch of chunks at a time); a JSON log
     from its solution records.  Both give the same figures for the same ticks (the compact
     cost is a float32: the residual level agrees to about 1e-7)."""
     with Log(path) as log:
@@ -78,7 +78,7 @@ def _summary(path: str, gap_s: float = 0.1) -> dict[str, Any]:
         t0 = info["start_ns"]
         if log.is_compact(fmt.TOPIC_SOLUTION):
             ticks = _TickTally(t0)
-            for cols in _tick_chunks(log):
+            for cols in _tick_batches(log):
                 ticks.add(cols)
             tally = ticks.result()
         else:
@@ -129,26 +129,34 @@ def _tally_records(sols: list[tuple[int, dict[str, Any]]], t0: int) -> dict[str,
     return {"ticks": len(sols), "valid": valid, "statuses": statuses, "worst": worst, "level": level}
 
 
-def _tick_chunks(log: Log) -> Iterator[dict[str, np.ndarray]]:
+def _tick_batches(log: Log, rows: int = 1 << 16) -> Iterator[dict[str, np.ndarray]]:
     """The ticks of a compact /hexapose/solution as columns (:data:`fmt.TICK_COLUMNS`, either
-    layout), one dict per chunk in file order: memory for one chunk, whatever the log's length."""
+    layout), in file order, in batches of the blocks of whole chunks holding about `rows`
+    ticks: memory for a batch whatever the log's length, and numpy's per-call cost spread over
+    many blocks (a chunk holds 0.25 s of ticks)."""
     cid = log.channel_id(fmt.TOPIC_SOLUTION)
     if cid is None:
         return
     chunks = [c for c in log.scan.chunks if c.index.get(cid) is not None]
+    blocks: list[dict[str, np.ndarray]] = []
+    held = 0
     for c, data in log.scan.buffers(chunks):
-        blocks = []
         for t, body in message_bodies(data, c.index[cid]):
             try:
-                blocks.append(fmt.decode_ticks_block(body))  # copies: the chunk buffer is reused
+                b = fmt.decode_ticks_block(body)  # copies: the chunk buffer is reused
             except ValueError as exc:
                 raise LogError(f"{log.path}: chunk at {c.start}: malformed tick block at {t} ns: {exc}") from exc
-        if blocks:
+            blocks.append(b)
+            held += len(b["t_ns"])
+        if held >= rows:
             yield {k: np.concatenate([b[k] for b in blocks]) for k, _ in fmt.TICK_COLUMNS}
+            blocks, held = [], 0
+    if blocks:
+        yield {k: np.concatenate([b[k] for b in blocks]) for k, _ in fmt.TICK_COLUMNS}
 
 
 class _TickTally:
-    """What :func:`_tally_records` counts, from Ticks columns added chunk by chunk (numpy; no
+    """What :func:`_tally_records` counts, from Ticks columns added a batch at a time (numpy; no
     record per tick).  Names of statuses and worst sensors keep the order of their first tick
     (as a Counter of records does, so the two agree on ties)."""
 

@@ -149,3 +149,85 @@ def test_a_second_run_on_the_same_client_computes_again(logs: list[Path], tmp_pa
     assert len(keys) == 3 and keys[0] != keys[2] and "-0-rig-x.mcap-" in keys[0]
     assert first[0]["ok"] and second[0]["ok"]
     assert (first[0]["machine"], second[0]["machine"]) == ("rig-a", "rig-b")
+
+
+# --------------------------------------------------------------------------- the compact encoding
+
+_FAULT = {"bias": {"L3": 0.003}, "bias_after_s": 0.6}  # L3 off by 3 mm in the second half: inconsistent solves naming L3
+
+
+def _compact_1(directory: Path, **kw: object) -> Path:
+    """A log written in the compact-1 layout (Ticks without cost, dof and worst, as hexapose wrote
+    them before compact-2; the block bytes are checked against the old encoder in test_ticks_format)."""
+    lines = fmt.TICKS_MSG.splitlines(True)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(fmt, "COMPACT", "compact-1")
+        mp.setattr(fmt, "TICKS_MSG", "".join(lines[: len(lines) - len(fmt.TICK_COLUMNS_2)]))
+        mp.setattr(fmt, "encode_ticks_block", lambda rows, columns=fmt.TICK_COLUMNS_1, _enc=fmt.encode_ticks_block: _enc(rows, fmt.TICK_COLUMNS_1))
+        path, _d, _s = make_log(directory, **kw)  # type: ignore[arg-type]
+    return path
+
+
+@pytest.fixture(scope="module")
+def encodings(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """One faulty machine's log written three ways: JSON, compact (compact-2) and compact-1."""
+    root = tmp_path_factory.mktemp("encodings")
+    kw = {"seconds": 1.2, "rate": 200.0, "seed": 4, "metadata": {"hostname": "rig-c"}, **_FAULT}
+    out = {}
+    for enc in ("json", "compact"):
+        path, _d, _s = make_log(root / enc, encoding=enc, **kw)  # type: ignore[arg-type]
+        out[enc] = path
+    out["compact-1"] = _compact_1(root / "compact-1", **kw)
+    return out
+
+
+def test_summary_of_a_compact_log_names_the_worst_sensor_and_the_residual_level(encodings: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with Log(encodings["compact"]) as log:
+        assert log.is_compact(fmt.TOPIC_SOLUTION)
+        assert log.scan.channels[log.channel_id(fmt.TOPIC_SOLUTION)].metadata[fmt.LAYOUT_KEY] == "compact-2"  # type: ignore[index]
+    report = tmp_path / "summary.json"
+    assert main(["fleet", "summary", str(encodings["compact"]), "--workers", "1", "--json", str(report)]) == 0
+    [r] = json.loads(report.read_text())["logs"]
+    assert r["ok"] and r["machine"] == "rig-c" and r["ticks"] == 240
+    assert r["worst_sensor"] == "L3" and r["worst_counts"]["L3"] == r["statuses"]["inconsistent"] >= 100
+    assert r["valid"] == r["statuses"]["unique"] < r["ticks"]
+    [level] = r["residual_level"]  # one window of 60 s
+    assert level["t_s"] == 0.0 and level["solves"] == r["ticks"] and level["chi2_dof_median"] > 0
+    assert "L3" in capsys.readouterr().out
+
+
+def test_summary_is_the_same_for_both_encodings(encodings: dict[str, Path], monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(fleet, "LEVEL_WINDOW_S", 0.3)  # several windows in a 1.2 s log (in this process: no Dask here)
+    j = fleet._summary(str(encodings["json"]))
+    c = fleet._summary(str(encodings["compact"]))
+    for key in ("ticks", "valid", "statuses", "drops", "gaps", "largest_gap_s", "worst_sensor", "worst_counts", "duration_s", "start_ns", "day", "machine"):
+        assert c[key] == j[key], key
+    assert j["worst_sensor"] == "L3" and j["statuses"]["inconsistent"] > 0
+    assert [w["t_s"] for w in c["residual_level"]] == [w["t_s"] for w in j["residual_level"]] == pytest.approx([0.0, 0.3, 0.6, 0.9])
+    assert [w["solves"] for w in c["residual_level"]] == [w["solves"] for w in j["residual_level"]]
+    # the compact cost is a float32: the medians agree to its precision
+    assert [w["chi2_dof_median"] for w in c["residual_level"]] == pytest.approx([w["chi2_dof_median"] for w in j["residual_level"]], rel=1e-6)
+    before, after = c["residual_level"][1]["chi2_dof_median"], c["residual_level"][2]["chi2_dof_median"]
+    assert after > 100 * before  # the faulty sensor shows in the level over time
+
+
+def test_compact_1_logs_stay_readable_by_replay_and_fleet(encodings: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    old = encodings["compact-1"]
+    with Log(old) as log:
+        cid = log.channel_id(fmt.TOPIC_SOLUTION)
+        assert log.scan.channels[cid].metadata[fmt.LAYOUT_KEY] == "compact-1"  # type: ignore[index]
+        assert b"cost" not in log.scan.schemas[log.scan.channels[cid].schema_id].data  # type: ignore[index]
+    assert main(["replay", "info", str(old)]) == 0
+    assert main(["replay", "solve", str(old), "--json"]) == 0
+    assert main(["replay", "export", str(old), "--csv", str(tmp_path / "t.csv"), "--parquet", str(tmp_path / "t.parquet")]) == 0
+    assert pq.read_metadata(tmp_path / "t.parquet").num_rows == 240
+    capsys.readouterr()
+    report = tmp_path / "summary.json"
+    assert main(["fleet", "summary", str(old), str(encodings["compact"]), "--workers", "1", "--json", str(report)]) == 0
+    r1, r2 = json.loads(report.read_text())["logs"]
+    assert r1["ok"] and r1["worst_sensor"] is None and r1["worst_counts"] == {} and r1["residual_level"] == []  # not recorded in compact-1
+    for key in ("ticks", "valid", "statuses", "drops", "gaps", "duration_s"):
+        assert r1[key] == r2[key], key
+    assert main(["fleet", "solve", str(old), "--workers", "1"]) == 0
+    assert main(["fleet", "export", str(old), "--out", str(tmp_path / "ds"), "--workers", "1"]) == 0
+    assert len(list((tmp_path / "ds").rglob("*.parquet"))) == 1

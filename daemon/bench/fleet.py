@@ -6,8 +6,9 @@ with one task per worker):
   20 one-minute 500 Hz logs (copies of one synthetic log with distinct names;
   ``--quick``: 4 logs of 2 s), the heaviest per-log job (decode, assemble,
   batch solve, compare);
-- fleet summary, 1 / 2 workers (logs per second): ``fleet.summarize_log`` (reads
-  the JSON topics: I/O and parsing) over the same logs;
+- fleet summary, 1 / 2 workers (logs per second): ``fleet.summarize_log`` over the
+  same logs (compact encoding: the file's scan, ``replay info``'s record times and the
+  Ticks columns, read and decompressed; no re-solve);
 - the speed-ups 2 workers / 1 worker, as ratios of the figures of the same run.
 """
 
