@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import shutil
 from pathlib import Path
@@ -163,7 +164,7 @@ def _compact_1(directory: Path, **kw: object) -> Path:
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(fmt, "COMPACT", "compact-1")
         mp.setattr(fmt, "TICKS_MSG", "".join(lines[: len(lines) - len(fmt.TICK_COLUMNS_2)]))
-        mp.setattr(fmt, "encode_ticks_block", lambda rows, columns=fmt.TICK_COLUMNS_1, _enc=fmt.encode_ticks_block: _enc(rows, fmt.TICK_COLUMNS_1))
+        mp.setattr(fmt, "encode_ticks_block", functools.partial(fmt.encode_ticks_block, columns=fmt.TICK_COLUMNS_1))
         path, _d, _s = make_log(directory, **kw)  # type: ignore[arg-type]
     return path
 
