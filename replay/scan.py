@@ -272,7 +272,13 @@ class Scan:
         self._cached = 0
         buf, self._buf = self._buf, None
         if isinstance(buf, mmap.mmap):
-            buf.close()
+            try:
+                buf.close()
+            except BufferError:
+                # A view of the map is still alive: a frame held after its function returned, as
+                # a sampling profiler's (Dask's, in a fleet worker, every 10 ms) keeps its locals.
+                # The map goes when that last view does; the log was read all the same.
+                pass
 
     def __enter__(self) -> "Scan":
         return self

@@ -232,3 +232,14 @@ def test_compact_1_logs_stay_readable_by_replay_and_fleet(encodings: dict[str, P
     assert main(["fleet", "solve", str(old), "--workers", "1"]) == 0
     assert main(["fleet", "export", str(old), "--out", str(tmp_path / "ds"), "--workers", "1"]) == 0
     assert len(list((tmp_path / "ds").rglob("*.parquet"))) == 1
+
+
+def test_a_log_closes_while_a_view_of_its_map_is_still_alive(encodings: dict[str, Path]) -> None:
+    # In a Dask worker, `fleet summary` failed now and then with "BufferError: cannot close
+    # exported pointers exist": the worker's sampling profiler holds frames (and so their views
+    # of the file's map) after their functions returned, while the job closes the log.
+    with Log(encodings["compact"]) as log:
+        view = log.scan.raw(0, 8)  # what such a frame holds
+    assert log.scan._buf is None  # closed for the log ...
+    assert bytes(view) == b"\x89MCAP0\r\n"  # ... and the map stays until its last view goes
+    del view
