@@ -160,7 +160,7 @@ class SolveReader:
         want = {self.cid, self.tf_cid} - {None}
         self.chunks = [c for c in log.scan.chunks if any(c.index.get(k) is not None for k in want)]
         self.path = log.path
-        self._ticks = BlockBuffer(_tick_count)
+        self._ticks = BlockBuffer(_tick_shape)
         self._tf: list[tuple[int, list[float]]] = []
         self.m_times: list[int] = []  # records cut out by the pattern: log time, groups
         self.m_groups: list[tuple[Any, ...]] = []
@@ -221,22 +221,60 @@ class SolveReader:
     def result(self) -> RecordedSolves:
         """The fresh solves taken, in log-time order (equal times in file order)."""
         if self.compact:
-            ticks, self._ticks = self._ticks, BlockBuffer(_tick_count)
-            buf, starts, counts = ticks.arrays()
-            return _compact_columns(fmt.decode_seq_blocks(buf, starts, counts, fmt.TICK_COLUMNS), self._tf)
+            ticks, self._ticks = self._ticks, BlockBuffer(_tick_shape)
+            buf, starts, shapes = ticks.arrays()
+            return _compact_columns(_decode_ticks(buf, starts, shapes), self._tf)
         return _columns(self.m_times, self.m_groups, self.j_rows, self.j_seq)
 
 
-_TICK_SIZES = tuple(np.dtype(dt).itemsize for _, dt in fmt.TICK_COLUMNS)
+_TICK_SIZES = {2: tuple(np.dtype(dt).itemsize for _, dt in fmt.TICK_COLUMNS), 1: tuple(np.dtype(dt).itemsize for _, dt in fmt.TICK_COLUMNS_1)}
 
 
-def _tick_count(body: Any) -> int | None:
-    """Ticks in a well-formed Ticks block (the columns of :data:`hexapose.replay.format.TICK_COLUMNS`), None otherwise."""
-    return fmt.seq_block_count(body, _TICK_SIZES)
+def _tick_shape(body: Any) -> tuple[int, int] | None:
+    """(ticks, layout) of a well-formed Ticks block: layout 2 (compact-2, the columns of
+    :data:`hexapose.replay.format.TICK_COLUMNS`) or 1 (compact-1: TICK_COLUMNS_1 only); None otherwise.
+    compact-2 is tried first: a compact-2 block also starts with a well-formed compact-1 message."""
+    n = fmt.seq_block_count(body, _TICK_SIZES[2])
+    if n is not None:
+        return n, 2
+    n = fmt.seq_block_count(body, _TICK_SIZES[1])
+    if n is None:
+        return None
+    # compact-1 only when nothing but padding follows, as decode_ticks_block decides: more bytes
+    # are a compact-2 tail, here a malformed one (the decoder raises for it)
+    rel = 0
+    for size in _TICK_SIZES[1]:
+        rel += -rel % 4 + 4
+        if n:
+            rel += -rel % size
+        rel += n * size
+    rel += -rel % 4
+    return (n, 1) if 4 + rel + 4 > len(body) else None
+
+
+def _decode_ticks(buf: Any, starts: np.ndarray, shapes: np.ndarray) -> dict[str, np.ndarray]:
+    """The columns (TICK_COLUMNS) of all Ticks blocks; compact-1 blocks read cost NaN, dof and
+    worst NO_CODE, as :func:`hexapose.replay.format.decode_ticks_block` gives them."""
+    if not len(starts):
+        return fmt.decode_seq_blocks(buf, starts, np.zeros(0, np.int64), fmt.TICK_COLUMNS)
+    counts, layout = shapes[:, 0], shapes[:, 1]
+    if np.all(layout == 2):
+        return fmt.decode_seq_blocks(buf, starts, counts, fmt.TICK_COLUMNS)
+    # compact-1 (an old log) all at once; a mix of layouts (never written by one recorder) block by block, in file order
+    groups = [(starts, counts, 1)] if np.all(layout == 1) else [(starts[k : k + 1], counts[k : k + 1], int(layout[k])) for k in range(len(starts))]
+    parts = []
+    for st, ct, lay in groups:
+        part = fmt.decode_seq_blocks(buf, st, ct, fmt.TICK_COLUMNS if lay == 2 else fmt.TICK_COLUMNS_1)
+        n = int(ct.sum())
+        part.setdefault("cost", np.full(n, np.nan, np.float32))
+        part.setdefault("dof", np.full(n, fmt.NO_CODE, np.uint8))
+        part.setdefault("worst", np.full(n, fmt.NO_CODE, np.uint8))
+        parts.append(part)
+    return {name: np.concatenate([p[name] for p in parts]) for name, _ in fmt.TICK_COLUMNS}
 
 
 def _tick_block_error(where: str, t: int, body: Any) -> Exception:
-    """The LogError for a Ticks block that :func:`_tick_count` refused (the decoder's reason)."""
+    """The LogError for a Ticks block that :func:`_tick_shape` refused (the decoder's reason)."""
     try:
         fmt.decode_ticks_block(body)
     except ValueError as exc:

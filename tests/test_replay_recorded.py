@@ -192,8 +192,9 @@ def test_compact_ticks_take_the_gather_path_and_equal_the_block_decoder(tmp_path
     with Log(path) as log:
         cid = log.channel_id(fmt.TOPIC_SOLUTION)
         bodies = [bytes(b) for c in log.scan.chunks if cid in c.index for _, b in message_bodies(log.scan.chunk_data(c), c.index[cid])]
-    counts = [R._tick_count(b) for b in bodies]
-    assert len(bodies) > 3 and None not in counts
+    shapes = [R._tick_shape(b) for b in bodies]
+    assert len(bodies) > 3 and None not in shapes and {s[1] for s in shapes if s} == {2}  # compact-2
+    counts = [s[0] for s in shapes if s]
     one = [fmt.decode_ticks_block(b) for b in bodies]
     assert counts == [len(c["t_ns"]) for c in one]
     starts = np.cumsum([0] + [len(b) for b in bodies[:-1]])
@@ -207,7 +208,7 @@ def test_compact_ticks_take_the_gather_path_and_equal_the_block_decoder(tmp_path
             decodes = True
         except ValueError:
             decodes = False
-        assert (R._tick_count(bodies[0][:n]) is not None) == decodes, n
+        assert (R._tick_shape(bodies[0][:n]) is not None) == decodes, n
 
 
 def test_recorders_frame_transforms_take_the_pattern(tmp_path: Path) -> None:
@@ -228,3 +229,31 @@ def test_recorders_frame_transforms_take_the_pattern(tmp_path: Path) -> None:
         got = [float(x) for x in m.groups()]
         assert got == want and np.array_equal(np.signbit(got), np.signbit(want)), b
     assert R._TF_RE.fullmatch(fmt.encode_tf(1, [math.nan, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])) is None
+
+
+def test_compact_1_ticks_blocks_are_gathered_with_their_own_columns() -> None:
+    """A compact-1 Ticks block (no cost, dof, worst) is recognised as such and gathered with
+    the columns decode_ticks_block gives it (cost NaN, dof and worst NO_CODE), alone or mixed
+    with compact-2 blocks; a compact-2 block cut inside its tail is refused, as the decoder does."""
+    recs = [
+        {"tick": k, "sample": k, "status": "unique", "valid": True, "fresh": True, "solve_time_s": 1e-4, "latency_s": 5e-4, "age_s": 1e-3,
+         "solution": {"status": "unique", "method": "four_angles", "cost": 1.5 + k, "residuals": dict.fromkeys(["L1", "L2", "L3", "L4", "L5", "L6", "t1_1", "t2_1"], 0.0), "worst": "L2"}}
+        for k in range(5)
+    ]
+    rows = [fmt.tick_row(1_000_000 * (k + 1), r) for k, r in enumerate(recs)]
+    old = fmt.encode_ticks_block(rows[:3], fmt.TICK_COLUMNS_1)
+    new = fmt.encode_ticks_block(rows[3:])
+    assert R._tick_shape(old) == (3, 1) and R._tick_shape(new) == (2, 2)
+    for bodies in ([old], [old, new], [new, old]):
+        starts = np.cumsum([0] + [len(b) for b in bodies[:-1]])
+        shapes = np.array([R._tick_shape(b) for b in bodies])
+        got = R._decode_ticks(b"".join(bodies), starts, shapes)
+        one = [fmt.decode_ticks_block(b) for b in bodies]
+        for k, _ in fmt.TICK_COLUMNS:
+            want = np.concatenate([c[k] for c in one])
+            assert got[k].dtype == want.dtype and np.array_equal(got[k], want, equal_nan=k == "cost"), k
+    assert np.isnan(R._decode_ticks(old, np.array([0]), np.array([(3, 1)]))["cost"]).all()
+    cut = new[: len(fmt.encode_ticks_block(rows[3:], fmt.TICK_COLUMNS_1)) + 6]  # a compact-2 block cut inside cost/dof/worst
+    with pytest.raises(ValueError):
+        fmt.decode_ticks_block(cut)
+    assert R._tick_shape(cut) is None
