@@ -189,6 +189,8 @@ _SO_TIMESTAMPNS = 35
 _TIMESPEC = struct.Struct("@ll")
 _HEADER = struct.Struct("=IB")
 _ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size)
+_new_message = object.__new__
+"""Makes a can.Message without running its __init__ (every slot is set right after)."""
 
 
 class FrameIO:
@@ -274,6 +276,39 @@ class VirtualIO(FrameIO):
                 out.append(m)
                 n += 1
         return False
+
+    def send(self, msg: can.Message) -> None:
+        """What ``VirtualBus.send`` does (a copy of `msg` into every other queue of the channel,
+        stamped now, ``is_rx`` set), with a copy of the message's fields instead of its
+        ``copy.deepcopy`` (measured 20-35 us per frame and receiver: the biggest part of sending)."""
+        bus: Any = self.bus
+        bus._check_if_open()
+        ts = msg.timestamp if bus.preserve_timestamps else time.time()
+        own = bus.queue
+        skip_own = not bus.receive_own_messages
+        all_sent = True
+        for q in bus.channel:
+            if q is own and skip_own:
+                continue
+            c = _new_message(can.Message)
+            c.timestamp = ts
+            c.arbitration_id = msg.arbitration_id
+            c.is_extended_id = msg.is_extended_id
+            c.is_remote_frame = msg.is_remote_frame
+            c.is_error_frame = msg.is_error_frame
+            c.channel = bus.channel_id
+            c.dlc = msg.dlc
+            c.data = bytearray(msg.data)  # the receiver's own bytes, as with deepcopy
+            c.is_fd = msg.is_fd
+            c.is_rx = q is not own
+            c.bitrate_switch = msg.bitrate_switch
+            c.error_state_indicator = msg.error_state_indicator
+            try:
+                q.put(c, block=True, timeout=None)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")
 
 
 class SocketcanIO(FrameIO):

@@ -174,6 +174,8 @@ class Daemon:
         self.state = DaemonState.from_config(config, modulo=modulo, solve=solve, encode=self._encode)
         self.recorder: RecorderLike | None = self._make_recorder() if recorder == "config" else recorder
         self._rx_rows, self._tx_rows = FramePacker(), FramePacker()  # the tick's frames, for the recorder
+        # a compact log keeps only scalars of the solution record: build just those (tick_record)
+        self._compact_log = getattr(self.recorder, "encoding", None) == "compact"
         self.recording_error: str | None = None
         self._fatal: RecordingError | None = None
         self.live = LivePublisher.from_config(config) if config.live.enabled else None  # Foxglove live view feed (docs/live.md)
@@ -451,9 +453,7 @@ class Daemon:
         prof = self.profile
         if rec is not None:
             c0 = time.thread_time() if prof is not None else 0.0
-            add_row = self._rx_rows.add_message  # packed; recorded once per tick (_record)
-            for m in frames:
-                add_row(m)
+            self._rx_rows.add_messages(frames)  # packed; recorded once per tick (_record)
             if prof is not None:
                 self._rx_rec_cpu += time.thread_time() - c0
         if not self._got_frame_since_open:
@@ -606,10 +606,7 @@ class Daemon:
         if rec is not None and out:
             prof = self.profile
             c0 = time.thread_time() if prof is not None else 0.0
-            t_ns = int(t * 1e9)
-            add = self._tx_rows.add_message  # packed; recorded once per tick (_record)
-            for m in out:
-                add(m, t_ns)
+            self._tx_rows.add_messages(out, int(t * 1e9))  # packed; recorded once per tick (_record)
             if prof is not None:
                 self._tx_rec_cpu += time.thread_time() - c0
         return t
@@ -870,7 +867,7 @@ class Daemon:
         latest = self.state.assembler.latest
         if out.fresh and latest is not None:
             rec.sample_set(int(latest.newest_rx * 1e9) if math.isfinite(latest.newest_rx) else t_ns, latest.sample, latest.values)
-        rec.solution(t_ns, self.solution_record(out, t_send))
+        rec.solution(t_ns, self.tick_record(out, t_send) if self._compact_log else self.solution_record(out, t_send))
 
     def solution_record(self, out: TickOutput, t_send: float) -> dict[str, Any]:
         """The tick's decision as recorded (hexapose.replay's solution topic)."""
@@ -890,6 +887,36 @@ class Daemon:
         }
         if sol is not None and out.fresh:
             rec["solution"] = sol.to_dict()
+        return rec
+
+    def tick_record(self, out: TickOutput, t_send: float) -> dict[str, Any]:
+        """:meth:`solution_record` as the compact log keeps it (``[recording] encoding =
+        "compact"``): the same keys, the pose as plain lists, and of the solver's record only its
+        scalars (no candidates, residuals or second copy of the pose: a compact Ticks row and
+        the FrameTransform take none of them, and building them was most of the recording's
+        CPU per tick)."""
+        sol = out.solution
+        pose = out.pose
+        rec: dict[str, Any] = {
+            "tick": self.state.diag.ticks,
+            "sample": out.sample,
+            "status": out.status,
+            "status_code": STATUS_CODES[out.status],
+            "valid": out.valid,
+            "continuity": out.continuity,
+            "fresh": out.fresh,
+            "pose": {"position": pose.position.tolist(), "quaternion": pose.quaternion.tolist()} if pose is not None else None,
+            "solve_time_s": out.solve_time,
+            "latency_s": (t_send - out.newest_rx) if (out.fresh and math.isfinite(out.newest_rx)) else None,
+            "age_s": out.age if math.isfinite(out.age) else None,
+        }
+        if sol is not None and out.fresh:
+            cost, cond = sol.cost, sol.condition
+            rec["solution"] = {
+                "status": sol.status.value, "method": sol.method, "cost": float(cost) if math.isfinite(cost) else None,
+                "condition": float(cond) if math.isfinite(cond) else None, "iterations": sol.iterations, "refined": sol.refined,
+                "worst": sol.worst, "message": sol.message,
+            }
         return rec
 
     def _periodic_steps(self) -> Iterator[None]:

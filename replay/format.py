@@ -30,7 +30,7 @@ import json
 import math
 import struct
 import time
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 
@@ -469,6 +469,22 @@ class FramePacker:
             ts = msg.timestamp
             t_ns = int(ts * 1e9 + 0.5) if ts else time.time_ns()
         self._rows.append(self._fmt(t_ns, msg.arbitration_id, message_flags(msg), msg.dlc, bytes(msg.data)))
+
+    def add_messages(self, msgs: Iterable[Any], t_ns: int | None = None) -> None:
+        """Several frames as :meth:`add_message` would add them one by one (the loop's frames of
+        one read or one send: one call, the flag bits inlined)."""
+        pack = self._fmt
+        append = self._rows.append
+        for msg in msgs:
+            if t_ns is None:
+                ts = msg.timestamp
+                t = int(ts * 1e9 + 0.5) if ts else time.time_ns()
+            else:
+                t = t_ns
+            fl = ((F_EXTENDED if msg.is_extended_id else 0) | (F_FD if msg.is_fd else 0) | (F_BRS if msg.bitrate_switch else 0)
+                  | (F_ERROR if msg.is_error_frame else 0) | (F_REMOTE if msg.is_remote_frame else 0)
+                  | (F_ESI if getattr(msg, "error_state_indicator", False) else 0))
+            append(pack(t, msg.arbitration_id, fl, msg.dlc, bytes(msg.data)))
 
     def __len__(self) -> int:
         return len(self._rows)

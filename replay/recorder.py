@@ -335,6 +335,8 @@ class Recorder:
         self._rotate_req = False
         self._stopping = False
         self._thread: threading.Thread | None = None
+        self._started = False
+        self._yield_gil = True  # the writer thread lets the caller's thread run every 32 records
         self._poll = min(0.02, self.chunk_seconds / 5)
         self._chunks_closed = 0
 
@@ -415,14 +417,19 @@ class Recorder:
 
     # ------------------------------------------------------------------ control
 
-    def start(self) -> "Recorder":
-        """Open the first file and start the writer thread.  Never raises: a failure
-        (e.g. an unwritable directory) shows as state "error"."""
-        if self._thread is not None:
+    def start(self, *, thread: bool = True) -> "Recorder":
+        """Open the first file and start the writer thread (`thread` False: no thread, the
+        caller calls :meth:`pump`).  Never raises: a failure (e.g. an unwritable directory)
+        shows as state "error"."""
+        if self._thread is not None or self._started:
             return self
+        self._started = True
         self._open_file()
-        self._thread = threading.Thread(target=self._run, name="hexapose-recorder", daemon=True)
-        self._thread.start()
+        if thread:
+            self._thread = threading.Thread(target=self._run, name="hexapose-recorder", daemon=True)
+            self._thread.start()
+        else:
+            self._yield_gil = False  # nobody to yield to
         return self
 
     def rotate(self) -> None:
@@ -504,21 +511,7 @@ class Recorder:
         try:
             while True:
                 stopping = self._stopping
-                self._drain()
-                if self._writer is not None:
-                    now = time.monotonic()
-                    if now >= self._next_chunk:
-                        self._guard(self._end_chunk)
-                    if self._writer is not None and (
-                        self._rotate_req
-                        or (self.rotate_seconds is not None and now - self._opened_mono >= self.rotate_seconds)
-                        or (self.rotate_bytes is not None and self._file_messages and self._stream.tell() >= self.rotate_bytes)
-                    ):
-                        self._rotate_req = False
-                        self._guard(self._roll)
-                elif self._rotate_req and not stopping:
-                    self._rotate_req = False
-                    self._open_file()  # retry after an error
+                self._turn(stopping)
                 if stopping and not self._q:
                     break
                 time.sleep(self._poll if not self._q else 0)
@@ -526,6 +519,40 @@ class Recorder:
             self._fail(exc)
         finally:
             self._finish_file()
+
+    def _turn(self, stopping: bool = False) -> None:
+        """One turn of the writer: write what is queued (until a chunk is due), close the chunk
+        when due, rotate when asked or past a limit, retry a failed file on rotate."""
+        self._drain()
+        if self._writer is not None:
+            now = time.monotonic()
+            if now >= self._next_chunk:
+                self._guard(self._end_chunk)
+            if self._writer is not None and (
+                self._rotate_req
+                or (self.rotate_seconds is not None and now - self._opened_mono >= self.rotate_seconds)
+                or (self.rotate_bytes is not None and self._file_messages and self._stream.tell() >= self.rotate_bytes)
+            ):
+                self._rotate_req = False
+                self._guard(self._roll)
+        elif self._rotate_req and not stopping:
+            self._rotate_req = False
+            self._open_file()  # retry after an error
+
+    def pump(self) -> None:
+        """The writer's work, on the calling thread, for a recorder started with
+        ``start(thread=False)``: write what is queued, close a chunk when due, rotate.  Call it
+        after queueing records and at least every ``chunk_seconds / 5`` (the recorder
+        process's child does: one thread, no interpreter lock handed between two).  Never raises."""
+        if self._thread is not None or self._stopping:
+            return
+        try:
+            while True:
+                self._turn()
+                if not self._q or self._writer is None or time.monotonic() >= self._next_chunk:
+                    break
+        except Exception as exc:  # noqa: BLE001 - as the writer thread: recording stops, the caller goes on
+            self._fail(exc)
 
     def _guard(self, fn: Any) -> None:
         try:
@@ -646,7 +673,8 @@ class Recorder:
                 self._written += n
                 self._file_messages += n
                 n = 0
-                sleep(0)  # let the loop thread have the GIL
+                if self._yield_gil:
+                    sleep(0)  # let the loop thread have the GIL
                 if monotonic() >= self._next_chunk:
                     break  # a backlog must not grow the chunk: close it on time (crash safety)
         self._written += n
@@ -740,7 +768,8 @@ class Recorder:
                 self._written += n
                 self._file_messages += n
                 n = 0
-                sleep(0)  # let the loop thread have the GIL
+                if self._yield_gil:
+                    sleep(0)  # let the loop thread have the GIL
                 if monotonic() >= self._next_chunk:
                     break  # a backlog must not grow the chunk: close it on time (crash safety)
         self._written += n

@@ -24,8 +24,9 @@ as the in-process recorder does with its full queue.  The loop never waits.
 
 Child side: polls the socket every ``CHILD_POLL_S`` (it never sleeps in ``recv``:
 a send to a process blocked on the socket wakes it inside the sender's syscall,
-which cost the loop thread ~90 us per tick), reads the batches, feeds its Recorder (whose own bounded queue and
-writer thread work as in-process), and sends its :meth:`Recorder.state` back
+which cost the loop thread ~90 us per tick), reads the batches, feeds its Recorder (started without a writer thread: the child's one
+thread writes after each batch with :meth:`Recorder.pump`, so no interpreter lock goes back
+and forth between two threads), and sends its :meth:`Recorder.state` back
 (JSON, about every 0.1 s, and a final one).  It ignores SIGINT, SIGTERM and
 SIGHUP: the parent decides (``rotate``, ``close``).  On end of file (the daemon
 died, SIGKILL included) it writes everything it received and finishes the
@@ -72,10 +73,13 @@ _BATCH_ITEMS = 256
 """Records per batch message at most (a batch of CAN FD frames stays below _MAX_MESSAGE)."""
 _PART_BYTES = 32 * 1024
 """Packed frame bytes per batch message at most (a message must fit the socket buffer)."""
-SEND_EVERY_S = 0.005
-"""s: the caller sends its batch at most this often (one syscall per ~5 ticks at 1 kHz)."""
-CHILD_POLL_S = 0.005
-"""s: the child reads the socket this often (it never blocks on it; see child_main)."""
+SEND_EVERY_S = 0.02
+"""s: the caller sends its batch at most this often (one syscall per ~20 ticks at 1 kHz; 20 ms
+of a 1 kHz CAN FD run is about 15 KB, well inside the socket buffer)."""
+CHILD_POLL_S = 0.02
+"""s: the child reads the socket this often (it never blocks on it; see child_main).  Each poll
+costs the child a recv, a sleep and a writer turn (~0.1 ms of CPU on a busy 2-core VM, a sleep
+alone 20 us): at 5 ms that was 26 ms of CPU a second with nothing to record."""
 CHILD_NICE = 10
 """Niceness the child adds to its own: on a busy core the writer yields to the control loop."""
 CLOSE_STALL_S = 10.0
@@ -143,6 +147,7 @@ class RecorderProcess:
         self.directory = probe.directory
         self.queue_size = probe.queue_size
         self.width = probe.width
+        self.encoding = probe.encoding
         self._compact = probe.encoding == "compact"
         self._rsize = fmt.row_size(self.width)
         # single frames (frame_in / frame_out) are packed here and sent as one record per tick
@@ -580,7 +585,7 @@ def child_main(fd: int) -> int:
         kwargs = pickle.loads(init)
         directory = kwargs.pop("directory")
         rec = Recorder(directory, **kwargs)
-        rec.start()
+        rec.start(thread=False)  # written from this thread (pump): no second thread, no GIL hand-over
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which keeps running
         rec = None
         tell(final=True, error=f"recorder process: {exc}")
@@ -597,6 +602,7 @@ def child_main(fd: int) -> int:
                 data = sock.recv(1 << 18)
             except BlockingIOError:
                 data = None
+                rec.pump()  # what came since, and a chunk when due
                 time.sleep(CHILD_POLL_S)
             if data is not None:
                 if not data:
@@ -604,8 +610,10 @@ def child_main(fd: int) -> int:
                 t = data[:1]
                 if t == _BATCH_MARSHAL:
                     _feed(rec, marshal.loads(data[1:]))
+                    rec.pump()
                 elif t == _BATCH_PICKLE:
                     _feed(rec, pickle.loads(data[1:]))
+                    rec.pump()
                 elif t == _ROTATE:
                     rec.rotate()
                 elif t == _CLOSE:
