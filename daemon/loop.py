@@ -133,7 +133,7 @@ class Diagnostics:
         self.tick_cpu = Window(self.window)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True)
 class TickOutput:
     """What one tick decided.
 
@@ -186,6 +186,19 @@ class TickOutput:
         }
 
 
+_new = object.__new__
+
+
+def _tick_output(now: float, status: str, valid: bool, continuity: bool, pose: Pose | None, solution: Solution | None, sample: int | None,
+                 fresh: bool, newest_rx: float, age: float, solve_time: float, received: float) -> TickOutput:
+    """TickOutput(...) (messages empty) without the frozen dataclass's one ``object.__setattr__``
+    per field: 13 of them were ~10 us of every tick on this VM."""
+    out = _new(TickOutput)
+    out.__dict__.update(now=now, status=status, valid=valid, continuity=continuity, pose=pose, solution=solution, sample=sample,
+                        fresh=fresh, newest_rx=newest_rx, age=age, solve_time=solve_time, received=received, messages=())
+    return out
+
+
 Encoder = Callable[["DaemonState", TickOutput], list[Any]]
 """Builds the frames of one tick (pose/status/heartbeat) from its decision."""
 
@@ -220,6 +233,8 @@ class DaemonState:
     """Sets whose bus timestamp was not on the expected clock (more than MAX_RX_AGE old or in
     the future): aged from their read time instead."""
     _names: tuple[tuple[str, ...], dict[int, tuple[str, str | None]], tuple[str, ...]] | None = None
+    _solve_kw: tuple[Any, dict[str, Any]] | None = None
+    """(the solver configuration, solve's keyword arguments from it): built once, not per tick."""
 
     @classmethod
     def from_config(
@@ -248,17 +263,17 @@ class DaemonState:
             lengths = tuple(f"L{i}" for i in range(1, 7))
             encoders = geometry.encoders
             angles: dict[int, tuple[str, str | None]] = {}
-            for leg in self.config.solver.legs or sorted(encoders):
+            for leg in sorted(self.config.solver.legs or encoders):  # in leg order, as Measurement keeps them
                 fitted = encoders.get(leg, ())
                 if "t1" in fitted:
                     angles[leg] = (f"t1_{leg}", f"t2_{leg}" if "t2" in fitted else None)
             passive = tuple(f"L{7 + j}" for j in range(len(geometry.passive_legs)))
             self._names = (lengths, angles, passive)
         lengths, angles, passive = self._names
-        return Measurement(
-            tuple(values[n] for n in lengths),
+        return Measurement._fast(
+            tuple([values[n] for n in lengths]),
             {leg: (values[a], values[b] if b is not None else None) for leg, (a, b) in angles.items()},
-            tuple(values[n] for n in passive),
+            tuple([values[n] for n in passive]),
         )
 
 
@@ -371,23 +386,10 @@ def step(state: DaemonState, frames: Iterable[tuple[FrameLike, float]], now: flo
             state.last_valid_pose = pose
             state.last_valid_time = received
     d.status_counts[status] += 1
-    out = TickOutput(
-        now=now,
-        status=status,
-        valid=valid,
-        continuity=continuity,
-        pose=pose if valid else None,
-        solution=solution,
-        sample=sample,
-        fresh=fresh,
-        newest_rx=rx,
-        age=age,
-        solve_time=solve_time,
-        received=received,
-    )
+    out = _tick_output(now, status, valid, continuity, pose if valid else None, solution, sample, fresh, rx, age, solve_time, received)
     if state.encode is not None:
-        # frozen and slotted: set the one field in place rather than copy the record (replace())
-        object.__setattr__(out, "messages", tuple(state.encode(state, out)))
+        # frozen: set the one field in place rather than copy the record (replace())
+        out.__dict__["messages"] = tuple(state.encode(state, out))
     state.last = out
     return state, out
 
@@ -426,16 +428,13 @@ def _solve(state: DaemonState, values: Mapping[str, float]) -> Solution | None:
         state.diag.measurement_errors += 1
         return None
     cfg = state.config.solver
+    kw = state._solve_kw
+    if kw is None or kw[0] is not cfg:
+        # once per configuration, not per tick (the tuning comparison is a dataclass __eq__)
+        kw = state._solve_kw = (cfg, {"refine": cfg.refine, "legs": tuple(cfg.legs) or None,
+                                      **({"tuning": cfg.tuning} if cfg.tuning != DEFAULT_TUNING else {})})  # [solver.tuning]; a test's solve stub need not take it
     try:
-        return state.solve(
-            state.config.geometry.geometry,
-            m,
-            cfg.method,
-            prior=state.last_valid_pose,
-            refine=cfg.refine,
-            legs=list(cfg.legs) or None,
-            **({"tuning": cfg.tuning} if cfg.tuning != DEFAULT_TUNING else {}),  # [solver.tuning]; a test's solve stub need not take it
-        )
+        return state.solve(state.config.geometry.geometry, m, cfg.method, prior=state.last_valid_pose, **kw[1])
     except Exception:  # noqa: BLE001 - a solver bug must not stop the loop; counted and reported
         state.diag.solver_errors += 1
         return None

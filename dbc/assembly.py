@@ -29,7 +29,7 @@ class FrameLike(Protocol):
 
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True)
 class SampleSet:
     """All required readings of one sampling instant.
 
@@ -42,6 +42,16 @@ class SampleSet:
     values: Mapping[str, float]
     completed: float
     newest_rx: float
+
+
+_new = object.__new__
+
+
+def _sample_set(sample: int, values: Mapping[str, float], completed: float, newest_rx: float) -> SampleSet:
+    """SampleSet(...) without the frozen dataclass's one ``object.__setattr__`` per field (once per set)."""
+    s = _new(SampleSet)
+    s.__dict__.update(sample=sample, values=values, completed=completed, newest_rx=newest_rx)
+    return s
 
 
 class _Pending:
@@ -109,7 +119,7 @@ class Assembler:
             p.newest_rx = frame.timestamp
         if p.missing:
             return False
-        self.latest = SampleSet(sample=s, values=p.values, completed=arrival, newest_rx=p.newest_rx)
+        self.latest = _sample_set(s, p.values, arrival, p.newest_rx)
         self.completed += 1
         # Everything not newer than s is now an older instant: drop it.
         for k in [k for k in self.pending if not self.newer(k, s)]:

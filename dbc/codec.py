@@ -181,7 +181,7 @@ class FrameLayout:
         raise KeyError(f"{self.name} has no signal {name!r}")
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True)
 class SensorFrame:
     """One accepted input frame.
 
@@ -197,6 +197,17 @@ class SensorFrame:
     arbitration_id: int
     values: dict[str, float]
     message: str = ""
+
+
+_new = object.__new__
+
+
+def _sensor_frame(sample: int, timestamp: float, arbitration_id: int, values: dict[str, float], message: str) -> SensorFrame:
+    """SensorFrame(...) without the frozen dataclass's one ``object.__setattr__`` per field
+    (decode's hot path: about half the cost of building the frame)."""
+    f = _new(SensorFrame)
+    f.__dict__.update(sample=sample, timestamp=timestamp, arbitration_id=arbitration_id, values=values, message=message)
+    return f
 
 
 @dataclass(frozen=True, slots=True)
@@ -376,7 +387,7 @@ class Codec:
                     return None
                 values[f.name] = raw / f.div + f.offset
             self.accepted[fid] += 1
-            return SensorFrame(counter, msg.timestamp, fid, values, lay.name)
+            return _sensor_frame(counter, msg.timestamp, fid, values, lay.name)
         except Exception:  # noqa: BLE001 - a malformed object must never stop the loop
             self._reject(fid if isinstance(fid, int) else -1, "unknown_id")
             return None

@@ -60,6 +60,38 @@ class Measurement:
         object.__setattr__(self, "angles", dict(sorted(angles.items())))
         object.__setattr__(self, "passive", passive)
 
+    @classmethod
+    def _fast(cls, lengths: tuple[float, ...], angles: dict[int, AnglePair], passive: tuple[float, ...]) -> "Measurement":
+        """Measurement(lengths, angles, passive) for readings that are already floats, with
+        `angles` keyed by leg numbers 1..6 in increasing order (the daemon's decoded sets):
+        the checks of ``__post_init__`` without its copies.  Anything else (a check fails, an
+        int, a leg out of order) goes through the full constructor: the same result, the same
+        errors."""
+        isf = math.isfinite
+        last = 0
+        ok = type(lengths) is tuple and type(passive) is tuple and type(angles) is dict and len(lengths) == 6
+        if ok:
+            for x in lengths:
+                if type(x) is not float or not (x > 0.0 and isf(x)):
+                    ok = False
+                    break
+        if ok:
+            for x in passive:
+                if type(x) is not float or not (x > 0.0 and isf(x)):
+                    ok = False
+                    break
+        if ok:
+            for leg, (t1, t2) in angles.items():
+                if type(leg) is not int or not last < leg <= 6 or type(t1) is not float or not isf(t1) or not (t2 is None or (type(t2) is float and isf(t2))):
+                    ok = False
+                    break
+                last = leg
+        if not ok:
+            return cls(lengths, angles, passive)
+        m = object.__new__(cls)
+        m.__dict__.update(lengths=lengths, angles=angles, passive=passive)
+        return m
+
     def with_angles(self, legs: Mapping[int, str | Sequence[str]]) -> "Measurement":
         """A copy that keeps only the encoders named per leg ("t1", "t2")."""
         out: dict[int, AnglePair] = {}
