@@ -96,6 +96,7 @@ CRC8_POLY = 0x1D
 CRC8_INIT = 0xFF
 CRC8_XOROUT = 0xFF
 _CRC_TABLE = _crc8_table(CRC8_POLY)
+_new = object.__new__
 
 
 def crc8_sae_j1850(data: bytes | bytearray | Iterable[int], init: int = CRC8_INIT) -> int:
@@ -114,6 +115,25 @@ def _id_prefix(frame_id: int, extended: bool = False) -> bytes:
 def frame_crc(frame_id: int, data: bytes | bytearray, extended: bool = False) -> int:
     """The CRC byte hexapose puts in byte 0 of frame `frame_id` whose payload is `data` (byte 0 ignored)."""
     return crc8_sae_j1850(_id_prefix(frame_id, extended) + bytes(data[1:]))
+
+
+def _message(timestamp: float, arbitration_id: int, data: bytearray, is_fd: bool, brs: bool) -> can.Message:
+    """``can.Message(timestamp=..., arbitration_id=..., is_extended_id=False, data=data, is_fd=...,
+    bitrate_switch=...)`` with every slot set directly (its __init__ was a third of encoding a frame)."""
+    m = _new(can.Message)
+    m.timestamp = timestamp
+    m.arbitration_id = arbitration_id
+    m.is_extended_id = False
+    m.is_remote_frame = False
+    m.is_error_frame = False
+    m.channel = None
+    m.is_fd = is_fd
+    m.is_rx = True
+    m.bitrate_switch = brs
+    m.error_state_indicator = False
+    m.data = data
+    m.dlc = len(data)
+    return m
 
 
 # ----------------------------------------------------------------------------- layout
@@ -199,9 +219,6 @@ class SensorFrame:
     message: str = ""
 
 
-_new = object.__new__
-
-
 def _sensor_frame(sample: int, timestamp: float, arbitration_id: int, values: dict[str, float], message: str) -> SensorFrame:
     """SensorFrame(...) without the frozen dataclass's one ``object.__setattr__`` per field
     (decode's hot path: about half the cost of building the frame)."""
@@ -257,6 +274,10 @@ class Codec:
         missing = [s for s in POSE_SIGNALS if s not in have]
         if missing:
             raise ConfigError(f"the DBC has no output signal(s) {missing}", file=source)
+        # looked up once (encode_outputs names the signal when it is missing, as before)
+        st_fields = {f.name: f for f in self.status_message.fields}
+        self._cost_field: FieldLayout | None = st_fields.get("Cost")
+        self._input_sample_mask: int | None = (1 << st_fields["InputSample"].length) - 1 if "InputSample" in st_fields else None
         self.status_codes: dict[str, int] = {v: k for k, v in self.status_message.field("SolStatus").choices.items()}
         self.method_codes: dict[str, int] = {v: k for k, v in self.status_message.field("Method").choices.items()}
         self.worst_codes: dict[str, int] = {v: k for k, v in self.status_message.field("Worst").choices.items()}
@@ -421,14 +442,7 @@ class Codec:
         for b in data[1:]:
             crc = t[crc ^ b]
         data[0] = (crc ^ 0xFF) ^ crc_xor
-        return can.Message(
-            timestamp=0.0 if timestamp is None else timestamp,
-            arbitration_id=lay.frame_id,
-            is_extended_id=False,
-            data=data,
-            is_fd=lay.is_fd,
-            bitrate_switch=lay.brs,
-        )
+        return _message(0.0 if timestamp is None else timestamp, lay.frame_id, data, lay.is_fd, lay.brs)
 
     def _raw_for(self, lay: FrameLayout, f: FieldLayout, value: Any) -> tuple[int, bool]:
         """(raw, ok).  Not ok: value missing / did not fit -> SNA (or the nearest limit if no SNA)."""
@@ -552,6 +566,8 @@ class Codec:
             quat: Sequence[float] | None = None
         elif hasattr(pose, "position"):
             pos, quat = pose.position, pose.quaternion
+            if hasattr(pos, "tolist") and hasattr(quat, "tolist"):
+                pos, quat = pos.tolist(), quat.tolist()  # floats, not numpy scalars
         else:
             pos, quat = pose
         pose_values: dict[str, float | None] = {}
@@ -563,11 +579,18 @@ class Codec:
         self._out_counter = (counter + 1) & 0xFF
         encode_error = False
         out: list[can.Message] = []
+        isfinite = math.isfinite
         for lay in self.pose_messages:
             raws = []
             for f in lay.fields:
                 val = pose_values.get(f.name)
-                raw = f.to_raw(float(val)) if val is not None else None
+                raw: int | None = None
+                if val is not None:
+                    x = float(val)
+                    if isfinite(x):  # FieldLayout.to_raw, inlined (7 signals a tick)
+                        raw = round((x - f.offset) * f.div)
+                        if raw < f.lo or raw > f.hi or raw == f.sna:
+                            raw = None
                 if raw is None:
                     if val is not None:
                         encode_error = True
@@ -583,7 +606,7 @@ class Codec:
         worst_code = 0 if worst is None else self.worst_codes.get(str(worst), 0)
         if worst is not None and worst_code == 0:
             self.encode_errors[(st.name, "Worst")] += 1
-        cost_f = st.field("Cost")
+        cost_f = self._cost_field or st.field("Cost")
         if cost is None or not math.isfinite(cost):
             cost_raw = cost_f.sna if cost_f.sna is not None else 0
         else:
@@ -598,7 +621,7 @@ class Codec:
             "Candidates": min(max(int(candidates), 0), 15),
             "Worst": worst_code,
             "Cost": cost_raw,
-            "InputSample": int(input_sample) & ((1 << st.field("InputSample").length) - 1),  # 8 bits classic, the whole 16-bit counter on CAN FD
+            "InputSample": int(input_sample) & (self._input_sample_mask or ((1 << st.field("InputSample").length) - 1)),  # 8 bits classic, the whole 16-bit counter on CAN FD
         }
         out.append(self._pack(st, counter, [(f, raws_by_name.get(f.name, 0)) for f in st.fields], timestamp))
         return out

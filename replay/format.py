@@ -630,7 +630,7 @@ def tick_row(t_ns: int, record: Mapping[str, Any], set_ns: int | None = None) ->
     sol = record.get("solution")
     fl = (T_VALID if record.get("valid") else 0) | (T_CONTINUITY if record.get("continuity") else 0) | (T_FRESH if record.get("fresh") else 0)
     s_status = method = NO_CODE
-    if isinstance(sol, Mapping):
+    if type(sol) is dict or isinstance(sol, Mapping):  # the dict first: typing's isinstance was a fifth of a row
         fl |= T_SOLVED
         s_status = STATUS_CODES.get(str(sol.get("status")), NO_CODE)
         method = METHOD_CODES.get(str(sol.get("method")), NO_CODE)

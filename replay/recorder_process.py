@@ -168,6 +168,7 @@ class RecorderProcess:
                                        "dropped_by_topic": {}, "queued": 0, "error": None, "files_list": []}
         self._error: str | None = None
         self._closed = False
+        self._start_cpu_s = 0.0
 
     # ------------------------------------------------------------------ caller side (the loop)
 
@@ -362,6 +363,7 @@ class RecorderProcess:
                 break
         with self._lock:
             self._read_states(0.0)
+        self._start_cpu_s = float(self._child.get("cpu_s") or 0.0)  # interpreter start-up and imports
         if self._child.get("state") == "recording":
             self._accepting = True
         elif self._error is None and self._child.get("error") is None:
@@ -474,7 +476,8 @@ class RecorderProcess:
 
     def state(self) -> dict[str, Any]:
         """The child's :meth:`Recorder.state` plus what this side dropped or still holds;
-        ``process``: the child's pid, CPU seconds and whether it runs."""
+        ``process``: the child's pid, CPU seconds (``start_cpu_s`` of them before it was
+        ready: interpreter start-up and imports) and whether it runs."""
         with self._lock:
             self._read_states(0.0)
             c = dict(self._child)
@@ -502,7 +505,7 @@ class RecorderProcess:
             "dropped_by_topic": by_topic,
             "queued": int(c.get("queued", 0)) + self._out_records + len(self._batch),
             "error": error,
-            "process": {"pid": proc.pid if proc is not None else None, "running": alive, "cpu_s": c.get("cpu_s")},
+            "process": {"pid": proc.pid if proc is not None else None, "running": alive, "cpu_s": c.get("cpu_s"), "start_cpu_s": self._start_cpu_s},
         }
 
     @property

@@ -205,12 +205,16 @@ def _split_figures(s: dict[str, Any], rate: float, tag: str, floor_pct: float) -
     ticks = max(1, s["ticks"])
     figs: list[dict[str, Any]] = []
     if split:
-        rec_child = 1e6 * s["recorder_process_cpu_s"] / ticks
+        # the child's start-up (a Python interpreter importing numpy, ~0.4 s of CPU here) is paid once,
+        # not per tick: the per-tick figure is what it uses while recording
+        start_cpu = float(((s.get("recorder") or {}).get("process") or {}).get("start_cpu_s") or 0.0)
+        rec_child = 1e6 * max(0.0, s["recorder_process_cpu_s"] - start_cpu) / ticks
         for part in ("receive", "solve", "encode_send", "recording", "loop"):
             figs.append({"name": f"{tag} CPU per tick: {part.replace('_', ' + ')}", "unit": "us", "median": split[part], "p99": split[part], "n": ticks,
                          "note": "loop thread, time.thread_time per part (Daemon(profile=True)), mean over the run"})
         figs.append({"name": f"{tag} CPU per tick: recorder process", "unit": "us", "median": rec_child, "p99": rec_child, "n": ticks,
-                     "note": "the recorder's child process CPU / ticks"})
+                     "note": f"the recorder's child process CPU while recording / ticks (its start-up, {start_cpu:.2f} s of CPU once, not included: "
+                             f"{1e6 * s['recorder_process_cpu_s'] / ticks:.0f} us per tick with it)"})
         total = split["total"] + rec_child
         figs.append({"name": f"{tag} CPU per tick with recording", "unit": "us", "median": total, "p99": total, "n": ticks, "target": "<= 200",
                      "note": f"loop thread {split['total']:.0f} us + recorder process {rec_child:.0f} us per tick (status and other threads not included)"})
