@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 import socket
+import time
 import uuid
 
 import can
@@ -165,3 +166,33 @@ def test_frame_io_picks_the_fast_path_for_the_bus() -> None:
     finally:
         bus.shutdown()
         other.shutdown()
+
+
+def test_virtual_io_send_delivers_what_virtualbus_send_does() -> None:
+    """VirtualIO.send (no deepcopy) gives every other receiver on the channel the frame
+    python-can's own send gives it: same fields, stamped now, is_rx, the receiver's own data
+    buffer; nothing to the sender's own queue."""
+    from hexapose.daemon.bus import frame_io
+
+    ch = "vio-send-test"
+    a, b, c = (can.Bus(interface="virtual", channel=ch) for _ in range(3))
+    try:
+        msg = can.Message(arbitration_id=0x123, data=bytearray(b"\x01\x02\x03"), is_extended_id=False, is_fd=True, bitrate_switch=True,
+                          error_state_indicator=True, timestamp=5.0)
+        a.send(msg)  # python-can's reference
+        ref = b.recv(1.0)
+        t0 = time.time()
+        frame_io(a).send(msg)
+        got, got_c = b.recv(1.0), c.recv(1.0)
+        assert ref is not None and got is not None and got_c is not None
+        for f in ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "dlc", "data", "is_fd", "is_rx", "bitrate_switch",
+                  "error_state_indicator"):
+            assert getattr(got, f) == getattr(ref, f), f
+        assert got.is_rx and got.channel == ch and t0 <= got.timestamp <= time.time()
+        assert got.data is not msg.data and got.data is not got_c.data  # each receiver its own bytes
+        got.data[0] = 0xFF
+        assert msg.data[0] == 1 and got_c.data[0] == 1
+        assert a.recv(0.0) is None  # not to itself (receive_own_messages is off)
+    finally:
+        for x in (a, b, c):
+            x.shutdown()

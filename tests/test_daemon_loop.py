@@ -8,6 +8,7 @@ runs the real solver on the Fig. 3 machine, where every solve is ambiguous).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -362,3 +363,24 @@ def test_timestamps_on_another_clock_fall_back_to_the_read_time_and_are_counted(
     _, out = step(st, [(f, 20.0) for f in _stamped(g, 1, rx)], now=20.001)
     assert out.valid and out.received == 20.0
     assert st.untrusted_timestamps == 1
+
+
+def test_measurement_fast_is_the_measurement() -> None:
+    """Measurement._fast (the loop's constructor): the same object as Measurement(...) for the
+    daemon's decoded sets, the same result or the same error for anything else."""
+    from hexapose.solvers.errors import MeasurementError
+    from hexapose.solvers.measurement import Measurement
+
+    good = ((1.0, 1.1, 1.2, 1.3, 1.4, 1.5), {1: (0.1, 0.2), 4: (0.3, None)}, (0.9,))
+    for args in [good, (good[0], {}, ()), ((1, 1.1, 1.2, 1.3, 1.4, 1.5), {1: (0.1, 0.2)}, ()), (good[0], {4: (0.3, None), 1: (0.1, 0.2)}, ()),
+                 (good[0], {1: (0.1, 0.2)}, (1,))]:
+        fast, full = Measurement._fast(*args), Measurement(*args)  # type: ignore[arg-type]
+        assert fast == full and list(fast.angles) == list(full.angles)
+        assert all(type(x) is float for x in (*fast.lengths, *fast.passive))
+    for bad in [((1.0, 1.1, -1.2, 1.3, 1.4, 1.5), {}, ()), ((1.0, 1.1, math.nan, 1.3, 1.4, 1.5), {}, ()), ((1.0,) * 5, {}, ()),
+                (good[0], {1: (math.inf, None)}, ()), (good[0], {7: (0.1, None)}, ()), (good[0], {}, (0.0,))]:
+        with pytest.raises(MeasurementError) as e_full:
+            Measurement(*bad)  # type: ignore[arg-type]
+        with pytest.raises(MeasurementError) as e_fast:
+            Measurement._fast(*bad)  # type: ignore[arg-type]
+        assert str(e_fast.value) == str(e_full.value)

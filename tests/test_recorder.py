@@ -50,10 +50,11 @@ def _read_all(path: Path, seeking: bool) -> list[tuple[str, int, bytes]]:
         return [(ch.topic, m.log_time, m.data) for _, ch, m in reader.iter_messages(log_time_order=False)]
 
 
-def _record(tmp_path: Path, n_frames: int = 2000, n_sol: int = 100, **kw) -> tuple[Recorder, list[can.Message]]:
+def _record(tmp_path: Path, n_frames: int = 2000, n_sol: int = 100, thread: bool = True, t0: float | None = None, **kw) -> tuple[Recorder, list[can.Message]]:
+    """`thread` False: no writer thread, the caller pumps after every record (the recorder process's child)."""
     rec = Recorder(tmp_path, config={"loop": {"rate": 500}}, geometry="name = 'x'\n", metadata={"method": "four_angles"}, fsync=False, **kw)
-    rec.start()
-    frames = _frames(n_frames, time.time())
+    rec.start(thread=thread)
+    frames = _frames(n_frames, time.time() if t0 is None else t0)
     for i, m in enumerate(frames):
         rec.frame_in(m)
         if i % (n_frames // n_sol) == 0:
@@ -61,9 +62,33 @@ def _record(tmp_path: Path, n_frames: int = 2000, n_sol: int = 100, **kw) -> tup
             rec.sample_set(t, i & 0xFF, {"L1": 0.5, "t1_1": 0.1})
             rec.solution(t, _solution(i // (n_frames // n_sol), valid=(i % 3 != 0)))
             rec.frame_out(can.Message(arbitration_id=0x300, data=b"\x01\x02"), t + 1000)
+        if not thread:
+            rec.pump()
     rec.diagnostics(time.time_ns(), {"ticks": n_sol})
     rec.close()
     return rec, frames
+
+
+def test_recorder_without_a_thread_writes_the_same_log(tmp_path: Path) -> None:
+    """start(thread=False) + pump(): the same frames and ticks as with the writer thread, and no thread runs."""
+    before = threading.active_count()
+    runs = {}
+    for thread in (True, False):
+        rec, frames = _record(tmp_path / str(thread), thread=thread, t0=1_700_000_000.0)
+        assert rec.state()["state"] == "closed" and rec.state()["dropped"] == 0 and rec._thread is (None if not thread else rec._thread)
+        [path] = log_files(tmp_path / str(thread))
+        rx, ticks = [], []
+        for topic, _, data in _read_all(path, True):
+            if topic == fmt.TOPIC_RX:
+                b = fmt.decode_frames_block(data)
+                rx += list(zip(b["t_ns"].tolist(), b["id"].tolist()))
+            elif topic == fmt.TOPIC_SOLUTION:
+                c = fmt.decode_ticks_block(data)
+                ticks += list(zip(c["t_ns"].tolist(), c["tick"].tolist(), c["flags"].tolist()))
+        runs[thread] = (sorted(rx), sorted(ticks))
+        assert len(rx) == len(frames) and len(ticks) == 100
+    assert runs[True] == runs[False]
+    assert threading.active_count() == before
 
 
 @pytest.mark.parametrize("seeking", [True, False])

@@ -181,3 +181,42 @@ def test_compact_ticks_give_the_same_solves(tmp_path: Path) -> None:
     k = np.flatnonzero(got.has_pose)
     assert 9 <= len(k) <= 11
     assert np.array_equal(got.position[k], ref.position[k]) and np.array_equal(got.quaternion[k], ref.quaternion[k])
+
+
+def test_the_compact_tick_record_gives_the_same_ticks_row() -> None:
+    """Daemon.tick_record (what a compact log is fed) has the keys of solution_record and gives
+    the same Ticks row and FrameTransform pose, for a solved tick, a re-published one and no_data."""
+    from types import SimpleNamespace
+
+    from hexapose.daemon.loop import TickOutput
+    from hexapose.daemon.run import Daemon
+    from hexapose.solvers import Geometry, solve
+    from hexapose.solvers.ik import inverse_kinematics_batch
+
+    from hexapose.replay.resolve import measurement_of
+
+    g = Geometry.example("general-6-6")
+    r = inverse_kinematics_batch(g, g.home_position[None, :], np.array([[1.0, 0.0, 0.0, 0.0]]))
+    values = {f"L{i + 1}": float(r["lengths"][0, i]) for i in range(6)}
+    for leg in sorted(g.encoders):
+        for e in g.encoders[leg]:
+            values[f"{e}_{leg}"] = float(r[e][0, leg - 1])
+    sol = solve(g, measurement_of(g, (), values), "auto")
+    fake = SimpleNamespace(state=SimpleNamespace(diag=SimpleNamespace(ticks=7)))
+    outs = [
+        TickOutput(now=1.0, status=sol.status.value, valid=sol.valid, continuity=False, pose=sol.pose, solution=sol, sample=3,
+                   fresh=True, newest_rx=0.9999, age=1e-4, solve_time=2e-5),
+        TickOutput(now=1.002, status=sol.status.value, valid=sol.valid, continuity=False, pose=sol.pose, solution=sol, sample=3,
+                   fresh=False, newest_rx=0.9999, age=2.1e-3, solve_time=0.0),
+        TickOutput(now=1.004, status="no_data", valid=False, continuity=False, pose=None, solution=None, sample=None,
+                   fresh=False, newest_rx=math.nan, age=math.inf, solve_time=0.0),
+    ]
+    for out in outs:
+        full = Daemon.solution_record(fake, out, out.now + 1e-4)  # type: ignore[arg-type]
+        slim = Daemon.tick_record(fake, out, out.now + 1e-4)  # type: ignore[arg-type]
+        assert set(slim) == set(full)
+        assert fmt.tick_row(10**18, slim, 10**18 - 5) == fmt.tick_row(10**18, full, 10**18 - 5)
+        assert fmt.tick_row(10**18, slim) == fmt.tick_row(10**18, full)
+        assert slim["pose"] == full["pose"]
+        if "solution" in full:
+            assert {k: v for k, v in full["solution"].items() if k not in ("pose", "candidates", "residuals")} == slim["solution"]
