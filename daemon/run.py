@@ -209,7 +209,8 @@ class Daemon:
         self.drain_cut = 0  # read passes stopped by DRAIN_BUDGET_S with frames still queued
         self.last_backlog = 0.0  # s, age of the oldest frame of the last read batch
         self.max_backlog = 0.0  # s, the largest such age since start
-        self._rx_rec_cpu = self._tx_rec_cpu = self._encode_cpu = 0.0  # profile accumulators (s)
+        self._rx_rec_cpu = self._encode_cpu = 0.0  # profile accumulators (s)
+        self._tx_pending: list[tuple[tuple[Any, ...], int]] = []  # frames sent, not yet packed for the recorder (_record)
         self._t_stop = math.inf
         self._next_due = -math.inf  # monotonic: when the next set is expected (trigger "data" naps until then)
         self._backoff = config.bus.reopen_min_s
@@ -604,12 +605,14 @@ class Daemon:
         self.frames_sent += len(out)
         rec = self.recorder
         if rec is not None and out:
-            prof = self.profile
-            c0 = time.thread_time() if prof is not None else 0.0
-            self._tx_rows.add_messages(out, int(t * 1e9))  # packed; recorded once per tick (_record)
-            if prof is not None:
-                self._tx_rec_cpu += time.thread_time() - c0
+            self._tx_pending.append((out, int(t * 1e9)))  # packed in _record (recording's part of the tick)
         return t
+
+    def _pack_sent(self) -> None:
+        """Pack the frames sent since the last call for the recorder (the tick's record of them)."""
+        for msgs, t_ns in self._tx_pending:
+            self._tx_rows.add_messages(msgs, t_ns)
+        self._tx_pending.clear()
 
     # ------------------------------------------------------------------ the loop
 
@@ -842,15 +845,15 @@ class Daemon:
             if prof is not None:
                 c_last = tt()
                 p = prof.parts
-                rx_rec, tx_rec, enc = self._rx_rec_cpu, self._tx_rec_cpu, self._encode_cpu
+                rx_rec, enc = self._rx_rec_cpu, self._encode_cpu
                 p["receive"] += c0 - c_prev - rx_rec
                 p["solve"] += c1 - c0 - enc
-                p["encode_send"] += enc + c2 - c1 - tx_rec
-                p["recording"] += rx_rec + tx_rec + c3 - c2
+                p["encode_send"] += enc + c2 - c1
+                p["recording"] += rx_rec + c3 - c2
                 p["loop"] += c_last - c3
                 prof.total += c_last - c_prev
                 prof.ticks += 1
-                self._rx_rec_cpu = self._tx_rec_cpu = self._encode_cpu = 0.0
+                self._rx_rec_cpu = self._encode_cpu = 0.0
                 c_prev = c_last
         self.loop_cpu = tt() - cpu0
         self.loop_wall = time.perf_counter() - wall0
@@ -862,6 +865,7 @@ class Daemon:
         if rec is None:
             return
         rec.frames_in(self._rx_rows.take())  # one compact record per tick and direction
+        self._pack_sent()
         rec.frames_out(self._tx_rows.take())
         t_ns = int(t_send * 1e9)
         latest = self.state.assembler.latest
@@ -966,6 +970,7 @@ class Daemon:
         if self.recorder is not None:
             try:
                 self.recorder.frames_in(self._rx_rows.take())
+                self._pack_sent()
                 self.recorder.frames_out(self._tx_rows.take())
                 self.recorder.close()
             except Exception as exc:  # noqa: BLE001 - closing must go on to the bus
