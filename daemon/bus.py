@@ -17,8 +17,12 @@ stops the open instead, so the daemon never runs with less than it asked for.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import errno as errno_mod
 import logging
+import math
+import os
 import queue
 import select
 import socket
@@ -205,6 +209,7 @@ class FrameIO:
     def __init__(self, bus: can.BusABC):
         self.bus = bus
         self.syscalls = 0  # system calls of the fast paths (reads, waits, sends); 0 here: python-can's own
+        self._failed: BaseException | None = None  # send_many: a failure after the first frame, raised next call
 
     def wait(self, timeout: float) -> Any:
         """Block up to `timeout` s for a frame; the frame, or None."""
@@ -222,6 +227,26 @@ class FrameIO:
 
     def send(self, msg: can.Message) -> None:
         self.bus.send(msg)
+
+    def send_many(self, msgs: Sequence[Any]) -> int:
+        """Send `msgs` in order; how many went out.  A failure of the first frame raises (as
+        :meth:`send`); a later one ends the call early and is raised by the next call (the
+        caller's call from the frame that failed), which sends nothing."""
+        exc = self._failed
+        if exc is not None:
+            self._failed = None
+            raise exc
+        sent = 0
+        for m in msgs:
+            try:
+                self.send(m)
+            except (can.CanError, OSError) as e:
+                if sent:
+                    self._failed = e
+                    return sent
+                raise
+            sent += 1
+        return sent
 
 
 class VirtualIO(FrameIO):
@@ -276,26 +301,169 @@ class VirtualIO(FrameIO):
         return False
 
 
-class SocketcanIO(FrameIO):
-    """SocketCAN: the raw socket read directly.
+class _Iovec(ctypes.Structure):
+    _fields_ = [("iov_base", ctypes.c_void_p), ("iov_len", ctypes.c_size_t)]
 
-    One ``recvmsg(MSG_DONTWAIT)`` per frame (python-can: a ``select`` and a ``recvmsg``)
-    and one more that finds the queue empty, no ``can.Message`` built (:class:`RxFrame`);
-    the receive time is the kernel's (SO_TIMESTAMPNS, which python-can enables).  Sends go
-    straight to the socket without waiting: a full transmit queue is an error (ENOBUFS /
-    EAGAIN), never a stall of the loop.  Kernel filters, FD mode and error-frame settings
-    stay python-can's."""
+
+class _Msghdr(ctypes.Structure):
+    _fields_ = [("msg_name", ctypes.c_void_p), ("msg_namelen", ctypes.c_uint32), ("msg_iov", ctypes.POINTER(_Iovec)),
+                ("msg_iovlen", ctypes.c_size_t), ("msg_control", ctypes.c_void_p), ("msg_controllen", ctypes.c_size_t),
+                ("msg_flags", ctypes.c_int)]
+
+
+class _Mmsghdr(ctypes.Structure):
+    _fields_ = [("msg_hdr", _Msghdr), ("msg_len", ctypes.c_uint)]
+
+
+class _Pollfd(ctypes.Structure):
+    _fields_ = [("fd", ctypes.c_int), ("events", ctypes.c_short), ("revents", ctypes.c_short)]
+
+
+_POLLIN = 0x001
+_CMSG_HDR = struct.Struct("@Nii")  # struct cmsghdr: cmsg_len, cmsg_level, cmsg_type
+_CMSG_DATA = (_CMSG_HDR.size + ctypes.sizeof(ctypes.c_size_t) - 1) // ctypes.sizeof(ctypes.c_size_t) * ctypes.sizeof(ctypes.c_size_t)
+_FRAME_HEADER = struct.Struct("=IBB1xB")  # can_id, len, flags (FD), len8_dlc: the header of can_frame / canfd_frame
+_MSG_DONTWAIT = socket.MSG_DONTWAIT
+
+
+def _libc() -> Any:
+    """libc with recvmmsg / sendmmsg and clock_nanosleep (glibc, musl); None where absent."""
+    global _LIBC
+    if _LIBC is False:
+        try:
+            lib = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+            lib.recvmmsg.argtypes = [ctypes.c_int, ctypes.POINTER(_Mmsghdr), ctypes.c_uint, ctypes.c_int, ctypes.c_void_p]
+            lib.sendmmsg.argtypes = [ctypes.c_int, ctypes.POINTER(_Mmsghdr), ctypes.c_uint, ctypes.c_int]
+            lib.clock_nanosleep.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p]
+            lib.ppoll.argtypes = [ctypes.c_void_p, ctypes.c_ulong, ctypes.c_void_p, ctypes.c_void_p]
+            _LIBC = lib
+        except (OSError, AttributeError):
+            _LIBC = None
+    return _LIBC
+
+
+_LIBC: Any = False
+
+
+_FD_LEN = bytes(min(x for x in (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64) if x >= n) for n in range(65))
+
+
+def pack_frame(msg: Any) -> bytes:
+    """A frame as the kernel takes it, byte for byte what python-can's ``build_can_frame``
+    builds: ``struct can_frame`` (16 bytes) or, for an FD frame, ``struct canfd_frame`` (72
+    bytes; flags FDF 0x04, BRS 0x01, ESI 0x02), the payload zero-padded (an FD payload to
+    the next valid FD length) and the DLC in the last header byte."""
+    can_id = msg.arbitration_id
+    if msg.is_extended_id:
+        can_id |= _CAN_EFF_FLAG
+    if msg.is_remote_frame:
+        can_id |= _CAN_RTR_FLAG
+    if msg.is_error_frame:
+        can_id |= _CAN_ERR_FLAG
+    data = bytes(msg.data)
+    flags = (0x01 if msg.bitrate_switch else 0) | (0x02 if msg.error_state_indicator else 0)
+    if msg.is_fd:
+        return _FRAME_HEADER.pack(can_id, msg.dlc if msg.is_remote_frame else _FD_LEN[len(data)], flags | 0x04, msg.dlc) + data.ljust(64, b"\0")
+    return _FRAME_HEADER.pack(can_id, msg.dlc if msg.is_remote_frame else len(data), flags, msg.dlc) + data.ljust(8, b"\0")
+
+
+def unpack_frame(frame: bytes) -> can.Message:
+    """The ``can.Message`` of a packed frame (:func:`pack_frame`'s inverse)."""
+    can_id, length, flags, _dlc = _FRAME_HEADER.unpack_from(frame)
+    is_fd = len(frame) == _CANFD_MTU
+    ext = bool(can_id & _CAN_EFF_FLAG)
+    return can.Message(arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF), is_extended_id=ext,
+                       is_remote_frame=bool(can_id & _CAN_RTR_FLAG), is_error_frame=bool(can_id & _CAN_ERR_FLAG),
+                       data=frame[8 : 8 + length], is_fd=is_fd, bitrate_switch=is_fd and bool(flags & 0x01),
+                       error_state_indicator=is_fd and bool(flags & 0x02))
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+_CLOCK_MONOTONIC = 1
+_TIMER_ABSTIME = 1
+
+
+def sleep_until(deadline: float) -> None:
+    """Sleep until `deadline` on ``time.monotonic``'s clock: one ``clock_nanosleep(TIMER_ABSTIME)``
+    where libc has it (``time.sleep`` reads the clock first: two system calls, which cost
+    tens of microseconds each in User-Mode Linux), else ``time.sleep``.  Returns at once for a
+    deadline in the past, and early when a signal arrives.""" 
+    lib = _libc()
+    if lib is None:
+        rem = deadline - time.monotonic()
+        if rem > 0:
+            time.sleep(rem)
+        return
+    sec = math.floor(deadline)
+    ts = _Timespec(int(sec), int((deadline - sec) * 1e9))
+    lib.clock_nanosleep(_CLOCK_MONOTONIC, _TIMER_ABSTIME, ctypes.byref(ts), None)  # EINTR: back early, the caller looks again
+
+
+class _Batch:
+    """`n` preallocated ``struct mmsghdr`` for one ``recvmmsg`` / ``sendmmsg`` call: a frame
+    buffer of 72 bytes (CANFD_MTU) and, for receiving, a control buffer for the timestamp."""
+
+    def __init__(self, n: int, control: bool):
+        self.n = n
+        self.frames = ctypes.create_string_buffer(_CANFD_MTU * n)
+        self.ctrl = ctypes.create_string_buffer(_ANC_SIZE * n) if control else None
+        self.iov = (_Iovec * n)()
+        self.hdr = (_Mmsghdr * n)()
+        base = ctypes.addressof(self.frames)
+        cbase = ctypes.addressof(self.ctrl) if self.ctrl is not None else 0
+        for i in range(n):
+            self.iov[i].iov_base = base + i * _CANFD_MTU
+            self.iov[i].iov_len = _CANFD_MTU
+            h = self.hdr[i].msg_hdr
+            h.msg_iov = ctypes.pointer(self.iov[i])
+            h.msg_iovlen = 1
+            if self.ctrl is not None:
+                h.msg_control = cbase + i * _ANC_SIZE
+                h.msg_controllen = _ANC_SIZE
+
+
+class SocketcanIO(FrameIO):
+    """SocketCAN: the raw socket read and written directly.
+
+    Receiving: one ``recvmmsg(MSG_DONTWAIT)`` takes every queued frame (up to the batch
+    size) in one system call, with its kernel receive time (SO_TIMESTAMPNS, which
+    python-can enables); fewer frames than asked for means the queue ran dry, so no
+    further call is needed to find it empty.  :meth:`wait` is one ``select`` and that
+    ``recvmmsg``: the frames beyond the first are handed out by the next :meth:`queued`
+    without a system call.  No ``can.Message`` is built (:class:`RxFrame`).  Where libc has
+    no ``recvmmsg`` (and with ``batch=False``): one ``recvmsg`` per frame and one more that
+    finds the queue empty.
+
+    Sending goes straight to the socket without waiting: a full transmit queue is an
+    error (ENOBUFS / EAGAIN), never a stall of the loop; :meth:`send_many` sends a tick's
+    frames with one ``sendmmsg``.  Kernel filters, FD mode and error-frame settings stay
+    python-can's.  :attr:`syscalls` counts the system calls made here."""
 
     kind = "socketcan"
+    BATCH = 64  # frames per recvmmsg call
 
-    def __init__(self, bus: can.BusABC, sock: socket.socket | None = None):
+    def __init__(self, bus: can.BusABC, sock: socket.socket | None = None, *, batch: bool = True):
         super().__init__(bus)
         self.sock = sock if sock is not None else bus.socket  # type: ignore[attr-defined]
         self.channel = getattr(bus, "channel", None)
-        from can.interfaces.socketcan.socketcan import build_can_frame
-
-        self._build = build_can_frame
         self._select = select.select
+        self._fd = self.sock.fileno()
+        lib = _libc() if batch else None
+        self._lib = lib
+        self._rx = _Batch(self.BATCH, control=True) if lib is not None else None
+        self._tx = _Batch(8, control=False) if lib is not None else None
+        self._held: list[RxFrame] = []  # frames read by wait() beyond the first
+        self._held_dry = True  # whether the read that filled _held found the queue empty
+        self._after_wait = False  # _held holds the rest of wait()'s read, not yet handed out
+        if lib is not None:
+            self.kind = "socketcan-mmsg"
+        self._pfd = _Pollfd(self._fd, _POLLIN, 0)
+        self._pfd_ref = ctypes.byref(self._pfd)
+        self._ts = _Timespec(0, 0)
+        self._ts_ref = ctypes.byref(self._ts)
 
     def _frame(self, cf: bytes, anc: list[tuple[int, int, bytes]]) -> RxFrame:
         ts = 0.0
@@ -309,19 +477,108 @@ class SocketcanIO(FrameIO):
         is_fd = len(cf) == _CANFD_MTU
         return RxFrame(ts, can_id, cf[8 : 8 + length], is_fd, cf[5] if is_fd else 0, self.channel)
 
-    def wait(self, timeout: float) -> Any:
+    def _read(self, out: list[Any], limit: int) -> bool:
+        """One recvmmsg of up to `limit` frames appended to `out`; True when the queue ran dry."""
+        rx = self._rx
+        assert rx is not None and self._lib is not None
+        n_ask = min(limit, rx.n)
+        hdr = rx.hdr
+        for i in range(n_ask):
+            hdr[i].msg_hdr.msg_controllen = _ANC_SIZE  # the kernel wrote the length it used
         self.syscalls += 1
-        try:
-            ready = self._select((self.sock,), (), (), max(0.0, timeout))[0]
-        except OSError as exc:
-            raise can.CanOperationError(f"Failed to receive: {exc.strerror}", exc.errno) from exc
-        if not ready:
-            return None
+        n = self._lib.recvmmsg(self._fd, hdr, n_ask, _MSG_DONTWAIT, None)
+        if n < 0:
+            err = ctypes.get_errno()
+            if err in (errno_mod.EAGAIN, errno_mod.EINTR):
+                return True
+            raise can.CanOperationError(f"Failed to receive: {os.strerror(err)}", err)
+        frames = rx.frames.raw
+        ctrl = rx.ctrl.raw if rx.ctrl is not None else b""
+        channel = self.channel
+        unpack_ts = _TIMESPEC.unpack_from
+        unpack_cmsg = _CMSG_HDR.unpack_from
+        unpack_head = _HEADER.unpack_from
+        for i in range(n):
+            h = hdr[i]
+            size = h.msg_len
+            off = i * _CANFD_MTU
+            ts = 0.0
+            if h.msg_hdr.msg_controllen >= _CMSG_DATA + _TIMESPEC.size:
+                coff = i * _ANC_SIZE
+                _clen, level, kind = unpack_cmsg(ctrl, coff)
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS:
+                    sec, ns = unpack_ts(ctrl, coff + _CMSG_DATA)
+                    ts = sec + ns * 1e-9
+            if ts == 0.0:
+                ts = time.time()
+            can_id, length = unpack_head(frames, off)
+            is_fd = size == _CANFD_MTU
+            out.append(RxFrame(ts, can_id, frames[off + 8 : off + 8 + length], is_fd, frames[off + 5] if is_fd else 0, channel))
+        return n < n_ask
+
+    def wait(self, timeout: float) -> Any:
+        if self._held:
+            return self._held.pop(0)
+        self.syscalls += 1
+        lib = self._lib
+        if lib is not None:
+            # ppoll: one system call (select.select reads the clock first for its deadline)
+            timeout = max(0.0, timeout)
+            sec = int(timeout)
+            self._ts.tv_sec, self._ts.tv_nsec = sec, int((timeout - sec) * 1e9)
+            r = lib.ppoll(self._pfd_ref, 1, self._ts_ref, None)
+            if r < 0:
+                err = ctypes.get_errno()
+                if err == errno_mod.EINTR:
+                    return None
+                raise can.CanOperationError(f"Failed to receive: {os.strerror(err)}", err)
+            if r == 0:
+                return None
+        else:
+            try:
+                ready = self._select((self.sock,), (), (), max(0.0, timeout))[0]
+            except OSError as exc:
+                raise can.CanOperationError(f"Failed to receive: {exc.strerror}", exc.errno) from exc
+            if not ready:
+                return None
         out: list[Any] = []
-        self.queued(out, 1)
+        if self._rx is not None:
+            dry = self._read(out, self._rx.n)
+            if not out:
+                return None
+            self._held = out[1:]
+            self._held_dry = dry
+            self._after_wait = True
+            return out[0]
+        self._queued_one_by_one(out, 1)
         return out[0] if out else None
 
     def queued(self, out: list[Any], limit: int) -> bool:
+        if self._after_wait:
+            # the rest of wait()'s read first; when that read found the queue dry, so is it now
+            # as far as this pass goes (frames that came since wake the next wait at once)
+            held = self._held
+            take = held[:limit]
+            out.extend(take)
+            del held[:limit]
+            if held:
+                return False
+            self._after_wait = False
+            if self._held_dry:
+                return True
+            limit -= len(take)
+            if limit <= 0:
+                return False
+        if self._rx is not None:
+            while limit > 0:
+                n0 = len(out)
+                if self._read(out, limit):
+                    return True
+                limit -= len(out) - n0
+            return False
+        return self._queued_one_by_one(out, limit)
+
+    def _queued_one_by_one(self, out: list[Any], limit: int) -> bool:
         recvmsg = self.sock.recvmsg
         frame = self._frame
         for _ in range(limit):
@@ -338,9 +595,51 @@ class SocketcanIO(FrameIO):
     def send(self, msg: can.Message) -> None:
         self.syscalls += 1
         try:
-            self.sock.send(self._build(msg), socket.MSG_DONTWAIT)
+            self.sock.send(pack_frame(msg), _MSG_DONTWAIT)
         except OSError as exc:
             raise can.CanOperationError(f"Failed to transmit: {exc.strerror}", exc.errno) from exc
+
+    def send_packed(self, frames: Sequence[bytes]) -> int:
+        """Send packed frames (:func:`pack_frame`), one ``sendmmsg`` per 8; how many went out
+        before the first failure.  Raises ``can.CanOperationError`` when none of a call's
+        frames went out (the errno of the failure)."""
+        tx, lib = self._tx, self._lib
+        if tx is None or lib is None:
+            sent = 0
+            for f in frames:
+                self.syscalls += 1
+                try:
+                    self.sock.send(f, _MSG_DONTWAIT)
+                except OSError as exc:
+                    if sent:
+                        return sent
+                    raise can.CanOperationError(f"Failed to transmit: {exc.strerror}", exc.errno) from exc
+                sent += 1
+            return sent
+        sent = 0
+        total = len(frames)
+        base = ctypes.addressof(tx.frames)
+        while sent < total:
+            chunk = frames[sent : sent + tx.n]
+            for i, f in enumerate(chunk):
+                ctypes.memmove(base + i * _CANFD_MTU, f, len(f))
+                tx.iov[i].iov_len = len(f)
+            self.syscalls += 1
+            n = lib.sendmmsg(self._fd, tx.hdr, len(chunk), _MSG_DONTWAIT)
+            if n < 0:
+                err = ctypes.get_errno()
+                if sent:
+                    return sent
+                raise can.CanOperationError(f"Failed to transmit: {os.strerror(err)}", err)
+            sent += n
+            if n < len(chunk):
+                return sent
+        return sent
+
+    def send_many(self, msgs: Sequence[Any]) -> int:
+        """Send `msgs` in order with as few system calls as the kernel allows; how many went out
+        before the first failure (the failure itself is raised when it is the first frame)."""
+        return self.send_packed([pack_frame(m) for m in msgs])
 
 
 def frame_io(bus: can.BusABC) -> FrameIO:

@@ -165,3 +165,109 @@ def test_frame_io_picks_the_fast_path_for_the_bus() -> None:
     finally:
         bus.shutdown()
         other.shutdown()
+
+
+def test_pack_frame_is_byte_for_byte_python_cans_frame_and_unpacks_back() -> None:
+    from can.interfaces.socketcan.socketcan import build_can_frame
+
+    from hexapose.daemon.bus import pack_frame, unpack_frame
+
+    msgs = [
+        can.Message(arbitration_id=0x100, data=bytes(range(8)), is_extended_id=False),
+        can.Message(arbitration_id=0x101, data=b"\x01\x02\x03", is_extended_id=False),
+        can.Message(arbitration_id=0x1ABCDE, data=b"\x01\x02", is_extended_id=True),
+        can.Message(arbitration_id=0x040, data=bytes(8), is_error_frame=True, is_extended_id=False),
+        can.Message(arbitration_id=0x123, data=bytes(range(12)), is_fd=True, bitrate_switch=True, is_extended_id=False),
+        can.Message(arbitration_id=0x124, data=bytes(range(10)), is_fd=True, error_state_indicator=True, is_extended_id=False),  # padded to 12
+        can.Message(arbitration_id=0x125, data=b"", is_extended_id=False),
+    ]
+    for m in msgs:
+        assert pack_frame(m) == build_can_frame(m), m
+        back = unpack_frame(pack_frame(m))
+        assert back.arbitration_id == m.arbitration_id and back.is_extended_id == m.is_extended_id
+        assert back.is_fd == m.is_fd and back.is_error_frame == m.is_error_frame
+        assert bytes(back.data)[: len(m.data)] == bytes(m.data)
+        assert back.bitrate_switch == m.bitrate_switch and back.error_state_indicator == m.error_state_indicator
+
+
+def test_socketcan_io_batches_reads_and_sends_into_single_system_calls() -> None:
+    """wait() is one ppoll and one recvmmsg that takes every queued frame; the next queued()
+    hands out the rest without a system call; send_many is one sendmmsg.  The one-by-one
+    fallback (no recvmmsg in libc) returns the same frames."""
+    from can.interfaces.socketcan.socketcan import build_can_frame
+
+    from hexapose.daemon.bus import SocketcanIO, _libc
+    from hexapose.dbc.codec import Codec
+
+    if _libc() is None:
+        pytest.skip("libc without recvmmsg / sendmmsg")
+    codec = Codec.from_dbc()
+    msgs = codec.encode_inputs(9, {"L1": 0.5, "L2": 0.51, "L3": 0.52, "L4": 0.53, "L5": 0.54, "L6": 0.55})
+    for batch in (True, False):
+        a, b = _socketcan_pair()
+        try:
+            io = SocketcanIO(None, sock=b, batch=batch)  # type: ignore[arg-type]
+            assert io.wait(0.01) is None
+            io.syscalls = 0
+            for m in msgs:
+                a.send(build_can_frame(m))
+            first = io.wait(1.0)
+            rest: list = []
+            assert io.queued(rest, 64) is True
+            got = [first, *rest]
+            assert [(g.arbitration_id, bytes(g.data)) for g in got] == [(m.arbitration_id, bytes(m.data)) for m in msgs]
+            assert all(g.timestamp > 0 for g in got)
+            if batch:
+                assert io.kind == "socketcan-mmsg"
+                assert io.syscalls == 2  # ppoll + recvmmsg; queued() found the rest already read, and the queue dry
+            else:
+                assert io.syscalls == 1 + len(msgs) + 1  # select, one recvmsg per frame, one that finds it empty
+            # a limit smaller than what is queued: not dry, the rest comes next time
+            for m in msgs:
+                a.send(build_can_frame(m))
+            part: list = []
+            assert io.queued(part, 2) is False and len(part) == 2
+            more: list = []
+            assert io.queued(more, 64) is True and len(more) == len(msgs) - 2
+            io.syscalls = 0
+            assert io.send_many(msgs) == len(msgs)
+            assert io.syscalls == (1 if batch else len(msgs))
+            assert [a.recv(72) for _ in msgs] == [build_can_frame(m) for m in msgs]
+        finally:
+            a.close()
+            b.close()
+
+
+def test_send_many_reports_how_far_it_got_and_raises_the_failure_on_the_next_call() -> None:
+    from hexapose.daemon.bus import FrameIO
+
+    class Failing:
+        def __init__(self) -> None:
+            self.sent: list[int] = []
+
+        def send(self, msg: can.Message) -> None:
+            if msg.arbitration_id == 3:
+                raise can.CanOperationError("Transmit buffer full", 105)
+            self.sent.append(msg.arbitration_id)
+
+    bus = Failing()
+    io = FrameIO(bus)  # type: ignore[arg-type]
+    msgs = [can.Message(arbitration_id=i, data=b"", is_extended_id=False) for i in range(1, 6)]
+    assert io.send_many(msgs) == 2  # 1 and 2 went out; 3 failed
+    with pytest.raises(can.CanOperationError):
+        io.send_many(msgs[2:])  # the failure of 3, without sending again
+    assert io.send_many(msgs[3:]) == 2
+    assert bus.sent == [1, 2, 4, 5]
+
+
+def test_sleep_until_an_absolute_monotonic_deadline() -> None:
+    import time
+
+    from hexapose.daemon.bus import sleep_until
+
+    t0 = time.monotonic()
+    sleep_until(t0 + 0.02)
+    assert time.monotonic() >= t0 + 0.02
+    t1 = time.monotonic()
+    sleep_until(t1 - 5.0)  # in the past: at once (wide margin: a busy machine)
+    assert time.monotonic() - t1 < 1.0
