@@ -56,6 +56,8 @@ from hexapose.solvers.rotation import Array, quat_normalize
 
 from hexapose.dbc.codec import Codec
 
+from .bus import SocketcanIO, frame_io, pack_frame, sleep_until, unpack_frame
+
 log = logging.getLogger(__name__)
 
 FAULT_KINDS = ("drop", "stuck", "bias", "bad_crc", "wrong_dlc", "counter_jump", "unknown_id", "garbage")
@@ -425,6 +427,8 @@ class Simulator:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
+        self._raw: SocketcanIO | None = None  # the bus's raw socket while run() sends on SocketCAN
+        self._packed: list[list[bytes]] | None = None  # prepare(encode=True): every sample's frames, packed
         self._truth_fh: Any = None
         self._truth_cm: Any = None
         self._truth_csv: Any = None
@@ -454,15 +458,25 @@ class Simulator:
         noisy = apply_noise_batch(exact, self.noise, self.rng)
         self._chunk = (k0, pos, quat, noisy)
 
-    def prepare(self, duration: float | None = None, samples: int | None = None) -> None:
+    def prepare(self, duration: float | None = None, samples: int | None = None, *, encode: bool = False) -> None:
         """Compute the readings of the whole run now (samples 0.. of `duration` s or `samples`).
 
         In-process runs (demo, bench) call it before the daemon starts: the chunks a
         running simulator computes (numpy, 0.3-0.6 ms holding the GIL every rate/10
-        samples) would otherwise interrupt the daemon's ticks.  About 200 bytes per sample."""
+        samples) would otherwise interrupt the daemon's ticks.  About 200 bytes per sample.
+
+        encode: also encode every sample's frames now, packed as the kernel takes them
+        (:func:`~hexapose.daemon.bus.pack_frame`; about 100 bytes more per sample), so that
+        a run on SocketCAN only sends them (``hexapose sim`` on a real bus: the encoding is
+        most of a sample's CPU).  Only for a run without faults (they alter frames as they
+        are sent); ignored otherwise."""
         n = samples if samples is not None else (None if duration is None else max(1, int(round(duration * self.rate_hz))))
-        if n is not None:
-            self._compute(0, n)
+        if n is None:
+            return
+        self._compute(0, n)
+        if encode and not self.faults.any:
+            codec, modulus = self.codec, self.codec.sample_modulus
+            self._packed = [[pack_frame(m) for m in codec.encode_inputs(k % modulus, self._readings(k)[2])] for k in range(n)]
 
     def _readings(self, k: int) -> tuple[Array, Array, dict[str, float]]:
         """Pose and noisy readings of sample k (computed in vectorised chunks of rate/10 samples,
@@ -600,6 +614,14 @@ class Simulator:
 
     def _send(self, msg: can.Message) -> None:
         assert self.bus is not None
+        raw = self._raw
+        if raw is not None:
+            try:
+                if raw.send_packed((pack_frame(msg),)):
+                    self.stats.frames_sent += 1
+                    return
+            except can.CanError:
+                pass  # a full transmit queue: python-can's send below waits for it
         try:
             self.bus.send(msg, timeout=self.period)
             self.stats.frames_sent += 1
@@ -608,15 +630,53 @@ class Simulator:
                 log.warning("simulator: send failed (%s); counting further failures", exc)
             self.stats.send_errors += 1
 
+    def _send_all(self, msgs: Sequence[can.Message]) -> None:
+        """The frames of one instant: on SocketCAN one ``sendmmsg`` for all of them (what fails
+        to go out is sent again one by one, waiting for the transmit queue), else one by one."""
+        raw = self._raw
+        if raw is None or len(msgs) < 2:
+            for m in msgs:
+                self._send(m)
+            return
+        try:
+            sent = raw.send_packed([pack_frame(m) for m in msgs])
+        except can.CanError:
+            sent = 0
+        self.stats.frames_sent += sent
+        for m in msgs[sent:]:
+            self._send(m)
+
+    def _send_packed(self, frames: list[bytes]) -> None:
+        """Pre-encoded frames of one sample (prepare(encode=True)) on the raw socket; what does
+        not go out at once is sent again through python-can, which waits for the queue."""
+        raw = self._raw
+        assert raw is not None
+        try:
+            sent = raw.send_packed(frames)
+        except can.CanError:
+            sent = 0
+        self.stats.frames_sent += sent
+        for f in frames[sent:]:
+            self._send(unpack_frame(f))
+
     def run(self, duration: float | None = None, samples: int | None = None) -> SimStats:
-        """Send until `duration` seconds / `samples` samples have passed, or :meth:`stop`."""
+        """Send until `duration` seconds / `samples` samples have passed, or :meth:`stop`.
+
+        Paced against absolute deadlines.  System calls are few because under User-Mode Linux
+        (and on a small controller) each costs tens to hundreds of microseconds: per sample
+        one clock read, one absolute sleep (``clock_nanosleep``) and, on SocketCAN, one
+        ``sendmmsg`` of all its frames (without latency or jitter) on the raw socket."""
         if self.bus is None:
             raise ConfigError("the simulator needs a bus to run", key="bus")
         n_total = samples if samples is not None else (None if duration is None else max(0, int(round(duration * self.rate_hz))))
+        io = frame_io(self.bus)
+        self._raw = io if isinstance(io, SocketcanIO) else None
+        absolute = self.clock is time.monotonic and self.sleep is time.sleep  # injected clocks (tests) sleep relatively
         self._open_truth()
         events: list[tuple[float, int, can.Message]] = []
         seq = 0
         t0 = self.clock()
+        now = t0
         k = 0
         try:
             while not self._stop.is_set():
@@ -625,20 +685,40 @@ class Simulator:
                 next_sample = t0 + k * self.period if (n_total is None or k < n_total) else math.inf
                 due = min(next_sample, events[0][0] if events else math.inf)
                 if self.realtime:
-                    now = self.clock()
+                    # `now` may be from before the last send: it is only ever earlier than the
+                    # true time, so a wait is never skipped; when behind, read the clock again
                     if due > now:
-                        self.sleep(min(due - now, 0.05))
-                        continue
+                        if absolute:
+                            sleep_until(min(due, now + 0.05))
+                        else:
+                            self.sleep(min(due - now, 0.05))
+                        now = self.clock()
+                        if due > now:
+                            continue
+                    else:
+                        now = self.clock()
                     late = now - due
                     if late > self.stats.max_late_s:
                         self.stats.max_late_s = late
                 if events and events[0][0] <= next_sample:
-                    _, _, msg = heapq.heappop(events)
-                    self._send(msg)
+                    batch = [heapq.heappop(events)[2]]
+                    while events and events[0][0] <= min(now, next_sample):  # all that are due, one call
+                        batch.append(heapq.heappop(events)[2])
+                    self._send_all(batch)
                     continue
                 # sampling instant of sample k
-                if self.realtime and self.clock() - next_sample > self.max_lag * self.period:
+                if self.realtime and now - next_sample > self.max_lag * self.period:
                     self.stats.late_skipped += 1
+                    k += 1
+                    continue
+                packed = self._packed
+                if packed is not None and k < len(packed) and self._raw is not None and self.generated is None and not self.faults.any:
+                    # frames encoded by prepare(encode=True): only the truth and the send are left
+                    assert self._chunk is not None  # prepare computed the whole run
+                    _, pos, quat, _ = self._chunk
+                    self._write_truth(SampleFrames(k, k % self.codec.sample_modulus, k * self.period, pos[k], quat[k], {}, []), next_sample)
+                    self.stats.samples += 1
+                    self._send_packed(packed[k])
                     k += 1
                     continue
                 s = self.generate_sample(k)
@@ -646,17 +726,21 @@ class Simulator:
                     self.generated.append(s)
                 self._write_truth(s, next_sample)
                 self.stats.samples += 1
-                for m in s.frames:
-                    delay = self.latency_s + (self.rng.uniform(0, self.jitter_s) if self.jitter_s else 0.0)
-                    if not self.realtime or delay == 0.0:
-                        self._send(m)
-                    else:
+                if not self.realtime or (self.latency_s == 0.0 and not self.jitter_s):
+                    if self.jitter_s:  # unpaced: no delay, but the same random stream as a paced run
+                        for _ in s.frames:
+                            self.rng.uniform(0, self.jitter_s)
+                    self._send_all(s.frames)
+                else:
+                    for m in s.frames:
+                        delay = self.latency_s + (self.rng.uniform(0, self.jitter_s) if self.jitter_s else 0.0)
                         heapq.heappush(events, (next_sample + delay, seq, m))
                         seq += 1
                 k += 1
         finally:
             self.stats.elapsed_s = self.clock() - t0
             self._close_truth()
+            self._raw = None
         return self.stats
 
     def start(self, duration: float | None = None, samples: int | None = None) -> None:

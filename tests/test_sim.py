@@ -253,3 +253,70 @@ def test_a_stall_skips_late_samples_then_keeps_the_schedule(general: Geometry) -
     t_last = bus.sent[-1][0]
     assert t_last - 100.0 == pytest.approx(499 / 500, abs=1e-6)  # back on the original schedule
     bus.shutdown()
+
+
+def _raw_pair(monkeypatch: pytest.MonkeyPatch):  # type: ignore[no-untyped-def]
+    """The simulator's SocketCAN path on a datagram socket pair: what it sends arrives on `rx`."""
+    import socket
+
+    import hexapose.daemon.sim as sim_mod
+    from hexapose.daemon.bus import SocketcanIO
+
+    tx, rx = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    tx.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    ios: list[SocketcanIO] = []
+
+    def fake_frame_io(bus: can.BusABC) -> SocketcanIO:
+        ios.append(SocketcanIO(bus, sock=tx))
+        return ios[-1]
+
+    monkeypatch.setattr(sim_mod, "frame_io", fake_frame_io)
+    return tx, rx, ios
+
+
+def _received(rx) -> list[bytes]:  # type: ignore[no-untyped-def]
+    out = []
+    rx.setblocking(False)
+    while True:
+        try:
+            out.append(rx.recv(72))
+        except BlockingIOError:
+            return out
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_on_socketcan_a_sample_is_one_send_and_pre_encoded_frames_equal_the_codecs(general: Geometry, monkeypatch: pytest.MonkeyPatch, fd: bool) -> None:
+    """On SocketCAN the simulator sends each sample's frames with one sendmmsg, packed as
+    python-can would; prepare(encode=True) (what `hexapose sim` does for a run without faults)
+    sends exactly the frames the codec encodes sample by sample."""
+    from can.interfaces.socketcan.socketcan import build_can_frame
+
+    tx, rx, ios = _raw_pair(monkeypatch)
+
+    class NoBus(can.BusABC):
+        def __init__(self) -> None:
+            super().__init__(channel="raw")
+
+        def send(self, msg, timeout=None):  # type: ignore[no-untyped-def]
+            raise AssertionError("the raw socket path sends, not python-can")
+
+        def _recv_internal(self, timeout):  # type: ignore[no-untyped-def]
+            return None, False
+
+    n = 40
+    try:
+        a = Simulator(general, Codec.from_dbc(fd=fd), NoBus(), rate_hz=200, seed=5, realtime=False, keep=True)
+        a.prepare(samples=n)
+        sa = a.run(samples=n)
+        got_a = _received(rx)
+        assert got_a == [build_can_frame(m) for s in (a.generated or []) for m in s.frames]
+        assert sa.frames_sent == len(got_a) and ios[-1].syscalls == n  # one sendmmsg per sample
+        b = Simulator(general, Codec.from_dbc(fd=fd), NoBus(), rate_hz=200, seed=5, realtime=False)
+        b.prepare(samples=n, encode=True)
+        assert b._packed is not None and len(b._packed) == n
+        sb = b.run(samples=n)
+        assert _received(rx) == got_a and sb.frames_sent == len(got_a) and sb.samples == n
+    finally:
+        tx.close()
+        rx.close()

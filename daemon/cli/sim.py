@@ -24,6 +24,10 @@ from hexapose.replay.output import check_output
 from .args import non_negative_float, non_negative_int, positive_float, positive_int
 
 
+PREPARE_MAX_SAMPLES = 100_000
+"""Runs up to this many samples are computed before they start (about 0.3 KB per sample)."""
+
+
 def add_subparser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("sim", help="simulate the sensor nodes: trajectory -> IK -> sensor model -> DBC frames on a CAN bus")
     add_bus_arguments(p)
@@ -78,6 +82,11 @@ def _do_sim(args: argparse.Namespace) -> int:
     try:
         sim = Simulator(geometry, codec, bus, traj, noise, args.rate, faults, args.truth,
                         latency_s=args.latency / 1e3, jitter_s=args.jitter / 1e3, seed=args.seed, realtime=not args.fast)
+        n = args.samples if args.samples is not None else (round(args.duration * args.rate) if args.duration else None)
+        if not args.fast and n is not None and n <= PREPARE_MAX_SAMPLES:
+            # readings (and, without faults, the encoded frames) computed before the first send:
+            # while sending, a sample costs one sleep, one clock read and one send
+            sim.prepare(samples=n, encode=True)
         print(f"hexapose sim: {geometry.name}, {len(sim.names)} sensors ({','.join(sim.names)}), {args.rate:g} Hz on "
               f"{getattr(bus, 'channel_info', args.channel)}; Ctrl-C stops", file=sys.stderr)
         try:
