@@ -59,7 +59,7 @@ from hexapose.replay.recorder import RecorderLike
 from hexapose.solvers.errors import HexaposeError
 from hexapose.solvers.solution import METHOD_CODES, STATUS_CODES
 
-from .bus import FrameIO, frame_io, open_bus
+from .bus import FrameIO, frame_io, open_bus, sleep_until
 from .config import DaemonConfig
 from .live import LivePublisher
 from .loop import MAX_RX_AGE, DaemonState, TickOutput, expire, step
@@ -523,7 +523,7 @@ class Daemon:
             due = min(self._next_due, t_end)
             rem = due - mono()
             if rem > 5e-5:
-                time.sleep(rem)
+                sleep_until(due)  # one clock_nanosleep (time.sleep reads the clock once more)
                 self._drain(mono() + DRAIN_BUDGET_S)
         while not self._stop:
             now = mono()
@@ -588,17 +588,19 @@ class Daemon:
         if self.bus is None or io is None:
             return time.time()
         failed: list[int] | None = None
-        for i, m in enumerate(msgs):
+        i, n = 0, len(msgs)
+        while i < n:
             try:
-                io.send(m)
-            except (can.CanError, OSError) as exc:
+                i += io.send_many(msgs[i:])  # SocketCAN: one sendmmsg for the tick; up to the first failure
+            except (can.CanError, OSError) as exc:  # frame i did not go out
                 self.send_errors += 1
                 failed = (failed or []) + [i]
                 code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
                 if code in _FATAL_ERRNO:
                     self._bus_failed(exc, time.monotonic())
-                    failed += list(range(i + 1, len(msgs)))
+                    failed += list(range(i + 1, n))
                     break
+                i += 1
         t = time.time()
         out = msgs if failed is None else tuple(m for i, m in enumerate(msgs) if i not in failed)
         self.frames_sent += len(out)

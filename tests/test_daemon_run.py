@@ -588,3 +588,38 @@ def test_run_puts_the_threads_scheduling_back() -> None:
         raise
     assert seen and seen[0][0] == os.SCHED_FIFO and seen[0][1] == 10 and seen[0][2] == {0}
     assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, os.sched_getaffinity(0)) == before
+
+
+def test_a_ticks_frames_go_out_in_one_batch_and_a_failed_frame_is_counted_alone() -> None:
+    """_send hands the tick's frames to FrameIO.send_many (one sendmmsg on SocketCAN); a frame
+    that fails is counted and left out of what is recorded as sent, the frames after it still
+    go out; a fatal errno (the interface went away) stops the tick's sends and fails the bus."""
+    import errno
+
+    from hexapose.daemon.bus import FrameIO
+    from hexapose.daemon.run import Daemon
+
+    class Bus:
+        def __init__(self, fail: dict[int, int]) -> None:
+            self.fail = fail
+            self.sent: list[int] = []
+
+        def send(self, msg: can.Message) -> None:
+            code = self.fail.get(msg.arbitration_id)
+            if code is not None:
+                raise can.CanOperationError("send failed", code)
+            self.sent.append(msg.arbitration_id)
+
+    msgs = tuple(can.Message(arbitration_id=i, data=b"", is_extended_id=False) for i in (0x200, 0x201, 0x202, 0x203))
+    d = Daemon(make_config(channel_name()), bus_factory=lambda: None, recorder=None)  # type: ignore[arg-type,return-value]
+    bus = Bus({0x201: errno.ENOBUFS})
+    d.bus, d._io = bus, FrameIO(bus)  # type: ignore[assignment,arg-type]
+    d._send(msgs)
+    assert bus.sent == [0x200, 0x202, 0x203] and d.send_errors == 1 and d.frames_sent == 3
+
+    failed: list[Exception] = []
+    d._bus_failed = lambda exc, now: failed.append(exc)  # type: ignore[method-assign]
+    bus = Bus({0x201: errno.ENODEV})
+    d.bus, d._io = bus, FrameIO(bus)  # type: ignore[assignment,arg-type]
+    d._send(msgs)
+    assert bus.sent == [0x200] and d.send_errors == 2 and d.frames_sent == 4 and len(failed) == 1
