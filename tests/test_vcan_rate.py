@@ -1,141 +1,249 @@
 """The real kernel path at rate: `hexapose run` on vcan0 fed by `hexapose sim` in its own
 process, `candump` receiving the same frames in the same machine as the C floor.
 
-A measurement, not a timing test: it asserts only what holds at any speed (the daemon ran,
-the frames arrived, every invalid tick is stale or no_data), and prints the figures (valid
-ticks in %, CPU per received frame of the daemon and of candump) as one JSON line, also
-written to ``$HEXAPOSE_RATE_OUT`` when set.  Run it through the vcan harness:
-``python tests/harness/run_vcan.py -- tests/test_vcan_rate.py`` (inside User-Mode Linux when
-the host has no vcan).  ``HEXAPOSE_RATE_HZ`` (default 200) and ``HEXAPOSE_RATE_S`` (default
-60) set the rate and the duration.
+Every actor is its own process on vcan0 (inside User-Mode Linux when the host has no vcan):
+
+- the feeder, ``hexapose sim -i socketcan -c vcan0 --rate R`` (``--fd`` on the FD profile);
+- the daemon, ``hexapose run`` at the same rate, ``[recording]`` on or off;
+- the C floor, ``candump -L vcan0,100:7E0`` receiving exactly the sensor frames the daemon
+  receives (identifiers 0x100-0x11F) and writing them to a file;
+- a second candump capturing the daemon's status frames only: the ticks as a consumer sees
+  them (valid or not, and why).
+
+After a warm-up, utime + stime of each process (the daemon with its recorder child) are read
+from /proc/PID/stat at the start and the end of the measured window; frames and ticks are
+counted in the captures over the same window (kernel receive times).
+
+A measurement, not a timing test: it asserts only what holds at any speed (the feeder and the
+daemon ran through the window, the frames arrived, every tick is a solve or says ``stale`` or
+``no_data``: no solver failure on clean data, the daemon exits cleanly) and prints the figures as a table (and
+``$HEXAPOSE_RATE_OUT``, JSON, when set).  In CI it runs one short case (200 Hz, 10 s, classic
+CAN, recording on).  The full measurement of docs/daemon-timing.md is one command::
+
+    HEXAPOSE_RATE_S=60 HEXAPOSE_RATE_PROFILE=both HEXAPOSE_RATE_RECORDING=both \\
+        python tests/harness/run_vcan.py -- tests/test_vcan_rate.py
+
+Settings (environment): ``HEXAPOSE_RATE_HZ`` (default 200), ``HEXAPOSE_RATE_S`` (measured
+window, default 10), ``HEXAPOSE_RATE_WARMUP_S`` (default 5), ``HEXAPOSE_RATE_PROFILE``
+(``classic``, ``fd`` or ``both``; default classic), ``HEXAPOSE_RATE_RECORDING`` (``on``,
+``off`` or ``both``; default on), ``HEXAPOSE_RATE_OUT`` (a JSON file, appended one line per
+case), ``HEXAPOSE_RATE_STRACE=1`` (attach ``strace -f -c`` to the feeder and to the daemon
+with its recorder child for the measured window and report system calls per sample and per
+tick by kind; strace slows both a lot, so that run's rates and CPU say nothing).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 import signal
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
+sys.path.insert(0, str(Path(__file__).resolve().parent / "harness"))
+
+import e2e
+
 pytestmark = [pytest.mark.vcan, pytest.mark.slow]
 
-_CLK = os.sysconf("SC_CLK_TCK")
+FLOOR_FILTER = "100:7E0"  # 0x100-0x11F: every sensor frame of both DBCs, nothing the daemon sends
+FD_DBC = e2e.DBC_PATH.with_name("hexapose_fd.dbc")
 
 
-def _cpu_s(pid: int) -> float:
-    """utime + stime of a process and its live children (the recorder's child process), s."""
-    total = 0.0
-    pids = [pid]
-    try:
-        for entry in os.listdir("/proc"):
-            if entry.isdigit():
-                try:
-                    fields = Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()
-                except OSError:
-                    continue
-                if int(fields[1]) == pid:
-                    pids.append(int(entry))
-    except OSError:
-        pass
+def _choices(var: str, default: str, values: dict[str, list[Any]]) -> list[Any]:
+    v = os.environ.get(var, default).strip().lower()
+    if v not in values:
+        raise pytest.UsageError(f"{var}={v!r}: expected one of {', '.join(values)}")
+    return values[v]
+
+
+PROFILES = _choices("HEXAPOSE_RATE_PROFILE", "classic", {"classic": ["classic"], "fd": ["fd"], "both": ["classic", "fd"]})
+RECORDING = _choices("HEXAPOSE_RATE_RECORDING", "on", {"on": [True], "off": [False], "both": [True, False]})
+
+
+def _strace_counts(path: Path) -> dict[str, int]:
+    """``strace -c`` summary -> system call name -> calls (errors included)."""
+    out: dict[str, int] = {}
+    row = re.compile(r"^\s*[\d.]+\s+[\d.]+\s+\d+\s+(\d+)\s+(?:(\d+)\s+)?(\w+)\s*$")
+    for line in path.read_text(errors="replace").splitlines():
+        m = row.match(line)
+        if m and m.group(3) != "total":
+            out[m.group(3)] = out.get(m.group(3), 0) + int(m.group(1))
+    return out
+
+
+def _attach_strace(name: str, pids: list[int], wd: Path) -> e2e.Proc:
+    """``strace -f -c`` attached to running processes (all their threads): counts only the
+    measured window, not the start-up; SIGINT detaches it and it writes the summary."""
+    cmd = ["strace", "-f", "-c", "-o", str(wd / f"{name}.strace")]
     for p in pids:
-        try:
-            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        total += (int(fields[11]) + int(fields[12])) / _CLK
-    return total
+        cmd += ["-p", str(p)]
+    return e2e.Proc(f"strace-{name}", cmd, wd)
 
 
-def _status(sock: Path, timeout: float = 60.0) -> dict:
-    from hexapose.daemon.status import query
-
-    end = time.monotonic() + timeout
-    while True:
-        try:
-            return query(sock)
-        except Exception:
-            if time.monotonic() > end:
-                raise
-            time.sleep(0.2)
-
-
-def test_daemon_at_rate_on_vcan_with_the_simulator_in_its_own_process(vcan_channel: str) -> None:
-    rate = float(os.environ.get("HEXAPOSE_RATE_HZ", "200"))
-    seconds = float(os.environ.get("HEXAPOSE_RATE_S", "60"))
-    exe = Path(sys.executable).with_name("hexapose")
-    work = Path(tempfile.mkdtemp(prefix="hxrate", dir="/tmp"))
-    sock = work / "hexapose.sock"
-    cfg = work / "hexapose.toml"
-    cfg.write_text(
-        f'[bus]\ninterface = "socketcan"\nchannel = "{vcan_channel}"\n[geometry]\nexample = "general-6-6"\n'
-        f'[loop]\nrate_hz = {rate}\n[recording]\ndirectory = "{work / "logs"}"\n[status]\nsocket = "{sock}"\n'
-    )
-    dump = open(work / "candump.txt", "w")
-    candump = subprocess.Popen(["candump", "-t", "z", vcan_channel], stdout=dump, stderr=subprocess.DEVNULL)
-    daemon = subprocess.Popen([str(exe), "run", "--config", str(cfg), "--duration", str(seconds + 60)], stderr=subprocess.PIPE, text=True)
-    sim = None
+def measure(channel: str, rate: float, duration: float, warmup: float, recording: bool, fd: bool, strace: bool) -> dict[str, Any]:
+    wd = e2e.workdir("hxk")
+    lay = e2e.Layout.from_dbc(FD_DBC if fd else e2e.DBC_PATH)
+    sock = wd / "s.sock"
+    floor_log, status_log = wd / "floor.log", wd / "status.log"
+    floor = e2e.start_candump(channel, floor_log, wd, filters=FLOOR_FILTER, name="candump-floor")
+    status_cap = e2e.start_candump(channel, status_log, wd, filters=f"{lay.status_id:03X}:7FF", name="candump-status")
+    daemon = feeder = None
     try:
-        # the socket answers from start-up on; wait until the loop runs (the slow guest may take a while)
-        doc = _status(sock, timeout=120)
-        until = time.monotonic() + 120
-        while not doc["running"] and time.monotonic() < until and daemon.poll() is None:
-            time.sleep(0.2)
-            doc = _status(sock, timeout=10)
-        assert doc["running"], doc.get("state")
-        sim = subprocess.Popen([str(exe), "sim", "-i", "socketcan", "-c", vcan_channel, "--rate", str(rate), "--duration", str(seconds)],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        # the window: from the first frames to the simulator's end
-        d0 = _status(sock)["diagnostics"]
-        end = time.monotonic() + 60
-        while d0["frames"]["received"] == 0 and time.monotonic() < end:
-            time.sleep(0.1)
-            d0 = _status(sock)["diagnostics"]
-        c0, k0 = _cpu_s(daemon.pid), _cpu_s(candump.pid)
-        sim.wait(timeout=seconds + 120)
-        d1 = _status(sock)["diagnostics"]
-        c1, k1 = _cpu_s(daemon.pid), _cpu_s(candump.pid)
+        cfg = e2e.daemon_config(wd / "hexapose.toml", channel, rate, sock, recording=(wd / "logs") if recording else None)
+        if fd:
+            text = cfg.read_text().replace('channel = "', 'fd = true\nchannel = "', 1)
+            cfg.write_text(text)
+        daemon = e2e.start_daemon(cfg, sock, wd)
+        max_age = float(e2e.query_status(sock)["config"]["loop"]["max_sample_age_ms"]) / 1e3
+        feeder = e2e.start_feeder(channel, rate, warmup + duration + 30.0, wd / "truth.jsonl", wd, seed=3,
+                                  extra=["--fd"] if fd else [])
+        # the feeder is sending once the daemon has received frames
+        end = time.monotonic() + 180
+        while e2e.query_status(sock)["diagnostics"]["frames"]["received"] == 0:
+            if time.monotonic() > end or not feeder.alive():
+                raise AssertionError(f"no frames from the feeder: {feeder.stderr()[-2000:]}")
+            time.sleep(0.5)
+        time.sleep(warmup)
+
+        def snap() -> dict[str, Any]:
+            d = e2e.query_status(sock)["diagnostics"]
+            return {"wall": time.time(), "daemon": sum(e2e.tree_cpu(daemon.pid).values()), "recorder_pids": e2e.children(daemon.pid),
+                    "floor": e2e.cpu_seconds(floor.pid), "status_cap": e2e.cpu_seconds(status_cap.pid),
+                    "feeder": sum(e2e.tree_cpu(feeder.pid).values()), "frames": d["frames"]["received"], "ticks": d["ticks"]}
+
+        tracers = []
+        if strace:
+            tracers = [_attach_strace("feeder", [feeder.pid], wd), _attach_strace("daemon", [daemon.pid, *e2e.children(daemon.pid)], wd)]
+            time.sleep(2.0)  # attached (strace stops each thread once to attach)
+        a = snap()
+        time.sleep(duration)
+        b = snap()
+        for t in tracers:
+            t.stop(signal.SIGINT, timeout=60)
+        feeder_alive = feeder.alive()
+        diag = e2e.query_status(sock)["diagnostics"]
+        feeder.stop(signal.SIGINT, timeout=60)
+        daemon_rc = daemon.stop(signal.SIGTERM, timeout=120)
+        feeder_out = e2e.feeder_stats(feeder)
     finally:
-        for p in (sim, daemon, candump):
-            if p is not None and p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in (sim, daemon, candump):
-            if p is not None:
-                try:
-                    p.wait(timeout=60)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-        dump.close()
-    lines = sum(1 for _ in open(work / "candump.txt"))
-    ticks = d1["ticks"] - d0["ticks"]
-    valid = d1["valid_ticks"] - d0["valid_ticks"]
-    frames = d1["frames"]["received"] - d0["frames"]["received"]
-    statuses = {k: d1["status_counts"].get(k, 0) - d0["status_counts"].get(k, 0) for k in d1["status_counts"]}
-    fig = {
-        "rate_hz": rate,
-        "seconds": seconds,
-        "ticks": ticks,
-        "valid_percent": 100.0 * valid / max(1, ticks),
-        "statuses": statuses,
-        "frames_received": frames,
-        "daemon_cpu_per_frame_us": 1e6 * (c1 - c0) / max(1, frames),
-        "daemon_cpu_percent": 100.0 * (c1 - c0) / seconds,
-        "candump_frames": lines,
-        "candump_cpu_per_frame_us": 1e6 * (k1 - k0) / max(1, lines),
-        "deadline_misses": d1["deadline_misses"] - d0["deadline_misses"],
-        "by_cause": d1.get("deadline_misses_by_cause"),
-        "catch_up": d1.get("catch_up"),
-        "receive_path": d1.get("receive_path"),
+        for p in (feeder, daemon):
+            if p is not None and p.alive():
+                p.stop(signal.SIGKILL)
+        floor.stop(signal.SIGINT)
+        status_cap.stop(signal.SIGINT)
+    t0, t1 = a["wall"], b["wall"]
+    all_inputs = e2e.parse_candump(floor_log, fd=fd)
+    inputs = [f for f in all_inputs if t0 <= f.ts < t1]
+    ticks = []
+    for f in e2e.parse_candump(status_log, fd=fd):
+        if t0 <= f.ts < t1 and e2e.frame_ok(f.fid, f.data, lay.length[f.fid]):
+            sig = lay.db.decode_message(f.fid, f.data, decode_choices=True)
+            ticks.append((f.ts, e2e._name(sig["Valid"]) == "valid", e2e._name(sig["SolStatus"]), int(sig["InputSample"])))
+    valid = sum(v for _, v, _, _ in ticks)
+    by_status: dict[str, int] = {}
+    for _, _, s, _ in ticks:
+        by_status[s] = by_status.get(s, 0) + 1
+    # age of each valid pose: its status frame minus the newest frame of its input set (both kernel times)
+    sets = e2e.input_sets(all_inputs, lay, counter_bytes=2 if fd else 1)
+    counts: dict[frozenset[int], int] = {}
+    for s in sets:
+        counts[s.ids] = counts.get(s.ids, 0) + 1
+    required = max(counts, key=lambda k: (counts[k], len(k))) if counts else frozenset()
+    by_c: dict[int, list[float]] = {}
+    for s in sets:
+        if required <= s.ids:
+            by_c.setdefault(s.counter, []).append(s.newest_rx)
+    ages = []
+    for ts, v, _, c in ticks:
+        if v:
+            rx = [x for x in by_c.get(c, []) if x <= ts]
+            if rx:
+                ages.append(ts - rx[-1])
+    wall = t1 - t0
+    cpu = {k: b[k] - a[k] for k in ("daemon", "floor", "status_cap", "feeder")}
+    n_in = len(inputs)
+    samples = n_in / max(1, len(required))
+    res: dict[str, Any] = {
+        "profile": "fd" if fd else "classic", "rate_hz": rate, "window_s": wall, "recording": recording,
+        "max_sample_age_ms": max_age * 1e3, "strace": strace,
+        "ticks": len(ticks), "ticks_expected": rate * wall, "valid": valid, "valid_share": valid / len(ticks) if ticks else 0.0,
+        "statuses": by_status, "input_frames": n_in, "frames_per_sample": len(required), "input_samples_per_s": samples / wall,
+        "daemon_frames_received": b["frames"] - a["frames"], "daemon_ticks": b["ticks"] - a["ticks"],
+        "cpu_s": cpu,
+        "cpu_per_frame_us": {k: (cpu[k] / n_in * 1e6 if n_in else None) for k in ("daemon", "floor", "feeder")},
+        "cpu_share": {k: cpu[k] / wall for k in cpu},
+        "daemon_cpu_per_tick_us": cpu["daemon"] / len(ticks) * 1e6 if ticks else None,
+        "feeder_cpu_per_sample_us": cpu["feeder"] / samples * 1e6 if samples else None,
+        "valid_age_ms": {"max": max(ages) * 1e3 if ages else None, "over_max_age": sum(x > max_age for x in ages), "n": len(ages)},
+        "catch_up": diag.get("catch_up"), "deadline_misses": diag.get("deadline_misses"),
+        "receive_path": diag.get("receive_path"),
+        "capture_drops": {"floor": e2e.capture_drops(floor_log), "status": e2e.capture_drops(status_log)},  # candump -d
+        "feeder_alive": feeder_alive, "feeder": feeder_out, "daemon_exit": daemon_rc, "machine": os.uname().release,
+        "cpus": os.cpu_count(), "recorder_process": bool(b["recorder_pids"]),
     }
-    line = json.dumps(fig)
-    print("hexapose-rate:", line, flush=True)
+    if strace:
+        res["syscalls"] = {}
+        for name, per, n in (("feeder", "sample", round(samples)), ("daemon", "tick", b["ticks"] - a["ticks"])):
+            counts_ = _strace_counts(wd / f"{name}.strace")
+            res["syscalls"][name] = {"per": per, "n": n, "total": sum(counts_.values()),
+                                     "by_kind": {k: v / max(1, n) for k, v in sorted(counts_.items(), key=lambda kv: -kv[1]) if v >= max(1, n) // 20}}
+    shutil.rmtree(wd, ignore_errors=True)
+    return res
+
+
+def table(r: dict[str, Any]) -> str:
+    pf = r["cpu_per_frame_us"]
+    ratio = pf["daemon"] / pf["floor"] if pf["daemon"] and pf["floor"] else float("nan")
+    rows = [
+        ("case", f"{r['profile']} CAN, {r['rate_hz']:g} Hz, {r['window_s']:.1f} s measured, recording {'on' if r['recording'] else 'off'}"
+                 f"{', under strace' if r['strace'] else ''} ({r['machine']}, {r['cpus']} CPU)"),
+        ("ticks (status frames)", f"{r['ticks']} of {r['ticks_expected']:.0f} slots"),
+        ("valid ticks", f"{r['valid']} = {100 * r['valid_share']:.2f} %  (target >= 99 %)"),
+        ("statuses", ", ".join(f"{k} {v}" for k, v in sorted(r["statuses"].items()))),
+        ("sensor frames in window", f"{r['input_frames']} ({r['input_samples_per_s']:.1f} samples/s of {r['frames_per_sample']} frames from the feeder)"),
+        ("CPU per frame, daemon", f"{pf['daemon']:.0f} us" + ("  (with its recorder child)" if r["recorder_process"] else "") if pf["daemon"] is not None else "-"),
+        ("CPU per frame, candump", f"{pf['floor']:.0f} us  (the C floor)" if pf["floor"] is not None else "-"),
+        ("daemon / candump", f"{ratio:.1f} x"),
+        ("CPU per tick, daemon", f"{r['daemon_cpu_per_tick_us']:.0f} us" if r["daemon_cpu_per_tick_us"] else "-"),
+        ("CPU per sample, feeder", f"{r['feeder_cpu_per_sample_us']:.0f} us" if r["feeder_cpu_per_sample_us"] else "-"),
+        ("CPU share of the window", ", ".join(f"{k} {100 * v:.0f} %" for k, v in r["cpu_share"].items())),
+        ("frames the captures lost", f"{r['capture_drops']['floor']} (floor), {r['capture_drops']['status']} (status)"),
+        ("valid pose age (max)", f"{r['valid_age_ms']['max']:.1f} ms, {r['valid_age_ms']['over_max_age']} over max_sample_age {r['max_sample_age_ms']:.1f} ms"
+         if r["valid_age_ms"]["max"] is not None else "-"),
+    ]
+    for who, sc in (r.get("syscalls") or {}).items():
+        kinds = ", ".join(f"{k} {v:.1f}" for k, v in sc["by_kind"].items())
+        rows.append((f"syscalls per {sc['per']}, {who}", f"{sc['total'] / max(1, sc['n']):.1f} ({kinds}; {sc['n']} {sc['per']}s)"))
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"| {k:<{w}} | {v} |" for k, v in rows)
+
+
+@pytest.mark.parametrize("recording", RECORDING, ids=lambda r: "recording_on" if r else "recording_off")
+@pytest.mark.parametrize("profile", PROFILES)
+def test_daemon_at_rate_on_vcan_with_the_simulator_in_its_own_process(vcan_channel: str, profile: str, recording: bool,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    rate = float(os.environ.get("HEXAPOSE_RATE_HZ", "200"))
+    seconds = float(os.environ.get("HEXAPOSE_RATE_S", "10"))
+    warmup = float(os.environ.get("HEXAPOSE_RATE_WARMUP_S", "5"))
+    strace = os.environ.get("HEXAPOSE_RATE_STRACE", "") not in ("", "0")
+    if strace and shutil.which("strace") is None:
+        pytest.skip("HEXAPOSE_RATE_STRACE needs strace")
+    r = measure(vcan_channel, rate, seconds, warmup, recording, profile == "fd", strace)
+    with capsys.disabled():
+        print(f"\n{table(r)}\n", flush=True)
     out = os.environ.get("HEXAPOSE_RATE_OUT")
     if out:
-        Path(out).write_text(line + "\n")
-    assert frames > 0 and ticks > 0 and lines > 0
-    assert set(k for k, v in statuses.items() if v) <= {"unique", "ambiguous", "stale", "no_data"}, statuses
+        with open(out, "a") as fh:
+            fh.write(json.dumps(r) + "\n")
+    # what holds at any speed
+    assert r["feeder_alive"], "the feeder ended inside the measured window"
+    assert r["input_frames"] > 0 and r["daemon_frames_received"] > 0 and r["ticks"] > 0, r
+    assert set(k for k, v in r["statuses"].items() if v) <= {"unique", "ambiguous", "stale", "no_data"}, r["statuses"]
+    assert r["daemon_exit"] == 0

@@ -13,8 +13,8 @@ by hand, checked with an independent CRC-8/SAE-J1850 and decoded with cantools
 from the shipped DBC; poses are compared with the feeder's truth file.  The
 project's code only runs in the feeder and the daemon processes.
 
-Used by ``tests/test_e2e_vcan.py`` (scenarios) and ``tools/vcan_kernel_path.py``
-(the issue-14 figures: valid share and CPU per frame against candump's).
+Used by ``tests/test_e2e_vcan.py`` (scenarios) and ``tests/test_vcan_rate.py`` (the
+issue-14 figures: valid share and CPU per frame against candump's).
 """
 
 from __future__ import annotations
@@ -90,11 +90,11 @@ class Layout:
         for m in db.messages:
             length[m.frame_id] = m.length
             if "HEXAPOSE" in m.senders:
-                if m.name == "HXP_HEARTBEAT":
+                if m.name in ("HXP_HEARTBEAT", "HXP_FD_HEARTBEAT"):
                     heartbeat_id = m.frame_id
                     continue
                 outputs[m.frame_id] = m.name
-                if m.name == "HXP_STATUS":
+                if m.name in ("HXP_STATUS", "HXP_FD_STATUS"):
                     status_id = m.frame_id
             else:
                 inputs[m.frame_id] = m.name
@@ -129,12 +129,16 @@ def capture_drops(path: Path) -> int:
         return sum(int(m.group(1)) for m in map(_DROP.search, fh) if m)
 
 
-def parse_candump(path: Path) -> list[Frame]:
-    """``candump -L`` lines ``(1700000000.123456) vcan0 204#3996...``; remote and FD lines skipped."""
+_FD_LINE = re.compile(r"^\((\d+\.\d+)\)\s+\S+\s+([0-9A-Fa-f]{3,8})##[0-9A-Fa-f]([0-9A-Fa-f]*)\s*$")
+
+
+def parse_candump(path: Path, fd: bool = False) -> list[Frame]:
+    """``candump -L`` lines ``(1700000000.123456) vcan0 204#3996...``; remote lines skipped, and
+    CAN FD lines (``ID##<flags><data>``) unless `fd`."""
     out = []
     with open(path, encoding="ascii", errors="replace") as fh:
         for line in fh:
-            m = _LINE.match(line)
+            m = _LINE.match(line) or (_FD_LINE.match(line) if fd else None)
             if m is None:
                 continue
             out.append(Frame(float(m.group(1)), int(m.group(2), 16), bytes.fromhex(m.group(3))))
@@ -219,21 +223,26 @@ class InputSet:
     newest_rx: float
 
 
-def input_sets(frames: Sequence[Frame], lay: Layout) -> list[InputSet]:
+def input_sets(frames: Sequence[Frame], lay: Layout, counter_bytes: int = 1) -> list[InputSet]:
     """Well-formed input frames grouped into samples (consecutive frames with equal Counter;
-    malformed frames -- wrong length or CRC -- are left out, as the daemon drops them)."""
+    malformed frames -- wrong length or CRC -- are left out, as the daemon drops them).
+    counter_bytes: the Counter's width after the CRC byte (1 on classic CAN, 2 on the FD
+    profile, whose 16-bit Counter the status frame's InputSample echoes)."""
     out: list[InputSet] = []
     cur: list[Frame] = []
 
+    def counter(f: Frame) -> int:
+        return int.from_bytes(f.data[1 : 1 + counter_bytes], "little")
+
     def flush() -> None:
         if cur:
-            out.append(InputSet(cur[0].data[1], frozenset(f.fid for f in cur), cur[0].ts, max(f.ts for f in cur)))
+            out.append(InputSet(counter(cur[0]), frozenset(f.fid for f in cur), cur[0].ts, max(f.ts for f in cur)))
             cur.clear()
 
     for f in frames:
         if f.fid not in lay.inputs or not frame_ok(f.fid, f.data, lay.length[f.fid]):
             continue
-        if cur and (f.data[1] != cur[0].data[1] or f.fid in {g.fid for g in cur}):
+        if cur and (counter(f) != counter(cur[0]) or f.fid in {g.fid for g in cur}):
             flush()
         cur.append(f)
     flush()
@@ -490,9 +499,10 @@ def query_status(socket: Path, timeout: float = 10.0) -> dict[str, Any]:
     return query(socket, timeout=timeout)
 
 
-def start_daemon(config: Path, socket: Path, workdir: Path, timeout: float = 400.0) -> Proc:
-    """``hexapose run --config FILE``; returns once its status socket answers with the bus open."""
-    p = Proc("daemon", [*HEXAPOSE, "run", "--config", str(config), "--log-level", "WARNING"], workdir)
+def start_daemon(config: Path, socket: Path, workdir: Path, timeout: float = 400.0, prefix: Sequence[str] = ()) -> Proc:
+    """``hexapose run --config FILE`` (after `prefix`, e.g. strace); returns once its status socket
+    answers with the bus open."""
+    p = Proc("daemon", [*prefix, *HEXAPOSE, "run", "--config", str(config), "--log-level", "WARNING"], workdir)
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if not p.alive():
@@ -510,8 +520,8 @@ def start_daemon(config: Path, socket: Path, workdir: Path, timeout: float = 400
 
 
 def start_feeder(channel: str, rate_hz: float, duration: float, truth: Path, workdir: Path,
-                 faults: Sequence[str] = (), seed: int = 1, extra: Sequence[str] = ()) -> Proc:
-    cmd = [*HEXAPOSE, "sim", "-i", "socketcan", "-c", channel, "--rate", f"{rate_hz:g}", "--duration", f"{duration:g}",
+                 faults: Sequence[str] = (), seed: int = 1, extra: Sequence[str] = (), prefix: Sequence[str] = ()) -> Proc:
+    cmd = [*prefix, *HEXAPOSE, "sim", "-i", "socketcan", "-c", channel, "--rate", f"{rate_hz:g}", "--duration", f"{duration:g}",
            "--truth", str(truth), "--seed", str(seed), *extra]
     for f in faults:
         cmd += ["--fault", f]

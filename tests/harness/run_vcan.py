@@ -144,6 +144,8 @@ def guest_script(work: Path, extra: list[str], command: list[str] | None = None)
         "CI": os.environ.get("CI", ""),
         "TMPDIR": str(work / "tmp"),
     }
+    # the tests' own settings (HEXAPOSE_RATE_HZ, ...) reach the guest; its init has none of the host's environment
+    env.update({k: v for k, v in os.environ.items() if k.startswith("HEXAPOSE_") and k != "HEXAPOSE_VCAN"})
     exports = "\n".join(f"export {k}={shlex.quote(v)}" for k, v in env.items())
     insmods = "\n".join(
         f"insmod {UML_MODULES / kver / 'kernel' / m} || fail 'insmod {m}'" for m in MODULES
@@ -171,7 +173,7 @@ poweroff -f
 
 
 def run_uml(extra: list[str], timeout: float, mem: str, command: list[str] | None = None) -> int:
-    """Boot UML, run the vcan tests (or `command`, e.g. tools/vcan_kernel_path.py) in it; its exit code."""
+    """Boot UML, run the vcan tests (or `command`, any command line for the guest) in it; its exit code."""
     work = Path(tempfile.mkdtemp(prefix="hexapose-vcan-uml-"))
     (work / "home").mkdir()
     (work / "tmp").mkdir()
