@@ -455,6 +455,9 @@ class SocketcanIO(FrameIO):
         self._lib = lib
         self._rx = _Batch(self.BATCH, control=True) if lib is not None else None
         self._tx = _Batch(8, control=False) if lib is not None else None
+        self._rx_used = self.BATCH  # headers whose msg_controllen the kernel may have changed
+        self._rx_frames = ctypes.addressof(self._rx.frames) if self._rx is not None else 0
+        self._rx_ctrl = ctypes.addressof(self._rx.ctrl) if self._rx is not None and self._rx.ctrl is not None else 0
         self._held: list[RxFrame] = []  # frames read by wait() beyond the first
         self._held_dry = True  # whether the read that filled _held found the queue empty
         self._after_wait = False  # _held holds the rest of wait()'s read, not yet handed out
@@ -483,17 +486,21 @@ class SocketcanIO(FrameIO):
         assert rx is not None and self._lib is not None
         n_ask = min(limit, rx.n)
         hdr = rx.hdr
-        for i in range(n_ask):
+        for i in range(min(self._rx_used, n_ask)):
             hdr[i].msg_hdr.msg_controllen = _ANC_SIZE  # the kernel wrote the length it used
         self.syscalls += 1
         n = self._lib.recvmmsg(self._fd, hdr, n_ask, _MSG_DONTWAIT, None)
         if n < 0:
             err = ctypes.get_errno()
+            if n_ask >= self._rx_used:
+                self._rx_used = 0
             if err in (errno_mod.EAGAIN, errno_mod.EINTR):
                 return True
             raise can.CanOperationError(f"Failed to receive: {os.strerror(err)}", err)
-        frames = rx.frames.raw
-        ctrl = rx.ctrl.raw if rx.ctrl is not None else b""
+        if n_ask >= self._rx_used:  # else headers past n_ask may still hold an old length: keep resetting them
+            self._rx_used = n
+        frames = ctypes.string_at(self._rx_frames, n * _CANFD_MTU)  # only what arrived
+        ctrl = ctypes.string_at(self._rx_ctrl, n * _ANC_SIZE)
         channel = self.channel
         unpack_ts = _TIMESPEC.unpack_from
         unpack_cmsg = _CMSG_HDR.unpack_from

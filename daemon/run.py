@@ -516,7 +516,7 @@ class Daemon:
         queued frames (:meth:`_drain`); a backlog left by the previous pass is read first."""
         mono = time.monotonic
         if self._backlog and self.bus is not None:
-            self._drain(mono() + DRAIN_BUDGET_S)
+            self._drain()
         if stop_on_fresh and not self._fresh and self.bus is not None:
             # the sensors are periodic: sleep until just before the next set is due, then read
             # it in one go (a set that comes early waits at most NAP_LEAD T plus timer slack)
@@ -524,7 +524,7 @@ class Daemon:
             rem = due - mono()
             if rem > 5e-5:
                 sleep_until(due)  # one clock_nanosleep (time.sleep reads the clock once more)
-                self._drain(mono() + DRAIN_BUDGET_S)
+                self._drain()
         while not self._stop:
             now = mono()
             if stop_on_fresh and self._fresh:
@@ -557,9 +557,11 @@ class Daemon:
                 self._on_frames((msg,), t)
                 self._drain(t + DRAIN_BUDGET_S)
 
-    def _drain(self, t_limit: float) -> None:
+    def _drain(self, t_limit: float | None = None) -> None:
         """Read every frame already queued (no waiting), in chunks, until the queue is empty or
-        monotonic `t_limit`; a pass cut by the limit leaves ``_backlog`` set."""
+        monotonic `t_limit` (None: DRAIN_BUDGET_S after the first read, which saves a clock
+        read: one system call, tens of microseconds in User-Mode Linux); a pass cut by the
+        limit leaves ``_backlog`` set."""
         io = self._io
         batch = self._batch
         mono = time.monotonic
@@ -577,7 +579,9 @@ class Daemon:
             if dry:
                 self._backlog = False
                 return
-            if now >= t_limit:
+            if t_limit is None:
+                t_limit = now + DRAIN_BUDGET_S
+            elif now >= t_limit:
                 self._backlog = True
                 self.drain_cut += 1
                 return
@@ -771,7 +775,7 @@ class Daemon:
             if self._stop:
                 break
             if not self._fresh and self.bus is not None and not self._backlog:
-                self._drain(mono() + DRAIN_BUDGET_S)  # a stale check sees what came meanwhile
+                self._drain()  # a stale check sees what came meanwhile
             c0 = tt()
             now = mono()
             self._fresh = False
