@@ -16,7 +16,7 @@ from pathlib import Path
 from hexapose.solvers import Geometry
 from hexapose.solvers.noise import NoiseModel
 
-from hexapose.daemon.bus import add_bus_arguments, open_bus
+from hexapose.daemon.bus import SocketcanIO, add_bus_arguments, frame_io, open_bus
 from hexapose.dbc.codec import Codec
 from hexapose.daemon.sim import Faults, Simulator, make_trajectory
 from hexapose.replay.output import check_output
@@ -86,7 +86,7 @@ def _do_sim(args: argparse.Namespace) -> int:
         if not args.fast and n is not None and n <= PREPARE_MAX_SAMPLES:
             # readings (and, without faults, the encoded frames) computed before the first send:
             # while sending, a sample costs one sleep, one clock read and one send
-            sim.prepare(samples=n, encode=True)
+            sim.prepare(samples=n, encode=isinstance(frame_io(bus), SocketcanIO))  # pre-encoded frames: the raw socket path only
         print(f"hexapose sim: {geometry.name}, {len(sim.names)} sensors ({','.join(sim.names)}), {args.rate:g} Hz on "
               f"{getattr(bus, 'channel_info', args.channel)}; Ctrl-C stops", file=sys.stderr)
         try:
