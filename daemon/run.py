@@ -59,7 +59,7 @@ from hexapose.replay.recorder import RecorderLike
 from hexapose.solvers.errors import HexaposeError
 from hexapose.solvers.solution import METHOD_CODES, STATUS_CODES
 
-from .bus import FrameIO, frame_io, open_bus
+from .bus import FrameIO, frame_io, open_bus, sleep_until
 from .config import DaemonConfig
 from .live import LivePublisher
 from .loop import MAX_RX_AGE, DaemonState, TickOutput, expire, step
@@ -517,15 +517,15 @@ class Daemon:
         queued frames (:meth:`_drain`); a backlog left by the previous pass is read first."""
         mono = time.monotonic
         if self._backlog and self.bus is not None:
-            self._drain(mono() + DRAIN_BUDGET_S)
+            self._drain()
         if stop_on_fresh and not self._fresh and self.bus is not None:
             # the sensors are periodic: sleep until just before the next set is due, then read
             # it in one go (a set that comes early waits at most NAP_LEAD T plus timer slack)
             due = min(self._next_due, t_end)
             rem = due - mono()
             if rem > 5e-5:
-                time.sleep(rem)
-                self._drain(mono() + DRAIN_BUDGET_S)
+                sleep_until(due)  # one clock_nanosleep (time.sleep reads the clock once more)
+                self._drain()
         while not self._stop:
             now = mono()
             if stop_on_fresh and self._fresh:
@@ -558,9 +558,11 @@ class Daemon:
                 self._on_frames((msg,), t)
                 self._drain(t + DRAIN_BUDGET_S)
 
-    def _drain(self, t_limit: float) -> None:
+    def _drain(self, t_limit: float | None = None) -> None:
         """Read every frame already queued (no waiting), in chunks, until the queue is empty or
-        monotonic `t_limit`; a pass cut by the limit leaves ``_backlog`` set."""
+        monotonic `t_limit` (None: DRAIN_BUDGET_S after the first read, which saves a clock
+        read: one system call, tens of microseconds in User-Mode Linux); a pass cut by the
+        limit leaves ``_backlog`` set."""
         io = self._io
         batch = self._batch
         mono = time.monotonic
@@ -578,7 +580,9 @@ class Daemon:
             if dry:
                 self._backlog = False
                 return
-            if now >= t_limit:
+            if t_limit is None:
+                t_limit = now + DRAIN_BUDGET_S
+            elif now >= t_limit:
                 self._backlog = True
                 self.drain_cut += 1
                 return
@@ -589,17 +593,19 @@ class Daemon:
         if self.bus is None or io is None:
             return time.time()
         failed: list[int] | None = None
-        for i, m in enumerate(msgs):
+        i, n = 0, len(msgs)
+        while i < n:
             try:
-                io.send(m)
-            except (can.CanError, OSError) as exc:
+                i += io.send_many(msgs[i:])  # SocketCAN: one sendmmsg for the tick; up to the first failure
+            except (can.CanError, OSError) as exc:  # frame i did not go out
                 self.send_errors += 1
                 failed = (failed or []) + [i]
                 code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
                 if code in _FATAL_ERRNO:
                     self._bus_failed(exc, time.monotonic())
-                    failed += list(range(i + 1, len(msgs)))
+                    failed += list(range(i + 1, n))
                     break
+                i += 1
         t = time.time()
         out = msgs if failed is None else tuple(m for i, m in enumerate(msgs) if i not in failed)
         self.frames_sent += len(out)
@@ -769,7 +775,7 @@ class Daemon:
             if self._stop:
                 break
             if not self._fresh and self.bus is not None and not self._backlog:
-                self._drain(mono() + DRAIN_BUDGET_S)  # a stale check sees what came meanwhile
+                self._drain()  # a stale check sees what came meanwhile
             c0 = tt()
             now = mono()
             self._fresh = False
