@@ -96,3 +96,23 @@ def test_bench_report_says_busy_and_load_from_the_results(tmp_path, capsys) -> N
     out = capsys.readouterr().out
     assert "a busy machine" in out
     assert "at the start: 2.5, 1, 0.5; at the end: 4, 2, 1" in out
+
+
+def test_calibrate_bench_peak_rss_is_the_childs_own_not_its_parents() -> None:
+    """A child started from a large process reports its own peak (VmHWM), not the parent's
+    size at the fork (which ru_maxrss keeps across exec: inside `bench all` that was the other
+    suites' memory, 570 MB against the calibration's ~100 MB)."""
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from hexapose.daemon.bench.calibrate import peak_rss_mb
+
+    big = np.ones(256 * 2**20 // 8)  # 256 MB, touched
+    assert peak_rss_mb() >= 256
+    code = "from hexapose.daemon.bench.calibrate import peak_rss_mb; print(peak_rss_mb())"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    child = float(r.stdout.strip())
+    del big
+    assert 1 < child < 200, child  # an interpreter with numpy imported: tens of MB

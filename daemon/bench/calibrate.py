@@ -9,9 +9,12 @@ offsets of 2 mrad; 1 um length noise, 17-bit encoders; random reachable poses
 over the workspace box (:func:`hexapose.solvers.calibrate.synthetic_machine`
 and :func:`~hexapose.solvers.calibrate.synthetic_sets`).
 
-Each size runs in a fresh subprocess, so its peak resident set size
-(``ru_maxrss``) is the calibration's own, plus the interpreter and numpy
-(shown separately as "before").
+Each size runs in a fresh subprocess, so its peak resident set size is the
+calibration's own, plus the interpreter and numpy (shown separately as
+"before").  The peak is the process's ``VmHWM`` (its address space since
+``exec``): Linux keeps a forked and exec'd child's ``ru_maxrss`` at least at the
+parent's size when it forked, which inside ``bench all`` is the other suites'
+memory.
 
 Figures:
 - calibrate 2,000 sets, every family: wall time (median and slowest of 3 runs;
@@ -60,9 +63,23 @@ def bench_geometry() -> Geometry:
     return Geometry.from_dict(d, source="bench")
 
 
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process's address space (MB): ``VmHWM`` of
+    ``/proc/self/status``, else ``ru_maxrss`` (which a forked child inherits from its parent)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024  # kB
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def _child(n: int, seed: int) -> dict[str, Any]:
     """One calibration of n sets, every family (runs in the subprocess)."""
-    import resource
     import time
 
     from hexapose.solvers.calibrate import PARAM_FAMILIES, calibrate, synthetic_machine, synthetic_sets
@@ -70,11 +87,11 @@ def _child(n: int, seed: int) -> dict[str, Any]:
     nominal = bench_geometry()
     truth = synthetic_machine(nominal, seed)
     sets, _, _ = synthetic_sets(truth, n, seed + 1)
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    before = peak_rss_mb()
     t0, c0 = time.perf_counter(), time.process_time()
     cal = calibrate(nominal, sets, params=PARAM_FAMILIES, seed=seed)
     dt, cpu = time.perf_counter() - t0, time.process_time() - c0
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak = peak_rss_mb()
     rep = cal.report
     return {"n": n, "seconds": dt, "cpu_seconds": cpu, "rss_mb": peak, "rss_before_mb": before, "iterations": rep["fit"]["iterations"],
             "parameters": rep["observability"]["free_parameters"], "families": rep["families"], "chi2_dof": rep["fit"]["chi2_dof"]}
