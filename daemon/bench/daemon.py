@@ -18,7 +18,8 @@ sched_priority``, as the real-time drop-in; needs root or CAP_SYS_NICE, skipped
 otherwise; its figures are named "... SCHED_FIFO 50 ...").  Before each rate, the
 scheduler floor: how often a do-nothing loop at that rate wakes later than the slack a
 tick has (the daemon cannot do better than that); the misses are reported by cause
-(``hexapose.daemon.schedule``) next to it, with their ratio to the floor.
+(``hexapose.daemon.schedule``) next to it, with their ratio to the floor.  Next to it the
+solve floor: the tick's solve back to back and after sleeping one period (:func:`solve_floor`).
 
 The normal-scheduling run is profiled (``Daemon(profile=True)``): the loop thread's CPU
 per tick split into receive (wait, read, decode, assemble), solve, encode + send,
@@ -121,6 +122,57 @@ def scheduler_floor(rate: float, duration: float, slack: float) -> dict[str, Any
     return {"n": n, "over": over, "p99_ms": late[int(0.99 * (n - 1))] * 1e3, "max_ms": late[-1] * 1e3}
 
 
+def solve_floor(rate: float, n: int) -> tuple[list[int], list[int]]:
+    """The tick's solve (general-6-6, method auto, refined) on `n` noisy samples of a 1 kHz
+    trajectory, twice: back to back, and each call after sleeping one period of `rate` Hz as a
+    tick does.  Returns the loop thread's CPU time per call (ns) of both, in that order.
+
+    On a virtual machine a thread that slept finds its core's caches, TLB and branch
+    predictors taken over (by the host's other work, or the core's idle state), and the same
+    work then costs more CPU: this is the part of the loop's "solve" that is the platform's.
+    Nothing else runs in the process meanwhile."""
+    import time
+
+    import numpy as np
+
+    from hexapose.solvers import Geometry, solve
+    from hexapose.solvers.ik import inverse_kinematics_batch
+    from hexapose.solvers.noise import NoiseModel, apply_noise_batch
+
+    from .solvers import _measurements, trajectory
+
+    g = Geometry.example("general-6-6")
+    pos, q = trajectory(g, n)
+    ms = _measurements(g, "four_angles", apply_noise_batch(inverse_kinematics_batch(g, pos, q), NoiseModel.from_geometry(g), np.random.default_rng(0)))
+    tt = time.thread_time_ns
+    T = 1.0 / rate
+    for m in ms[:50]:
+        solve(g, m, "auto")  # warm
+    out: tuple[list[int], list[int]] = ([], [])
+    for gap, times in ((0.0, out[0]), (T, out[1])):
+        for m in ms:
+            if gap:
+                time.sleep(gap)
+            c = tt()
+            solve(g, m, "auto")
+            times.append(tt() - c)
+    return out
+
+
+def _solve_floor_figures(rate: float, n: int) -> list[dict[str, Any]]:
+    import numpy as np
+
+    hot, slept = solve_floor(rate, n)
+    tag = f"{rate:g} Hz solve floor"
+    return [
+        {"name": f"{tag}: back to back", "unit": "us", "median": float(np.median(hot)) / 1e3, "p99": float(np.percentile(hot, 99)) / 1e3, "n": n,
+         "note": "the tick's solve (general-6-6, auto, refined) called in a loop, thread CPU time per call"},
+        {"name": f"{tag}: after sleeping one period", "unit": "us", "median": float(np.median(slept)) / 1e3, "p99": float(np.percentile(slept, 99)) / 1e3, "n": n,
+         "baseline": f"{tag}: back to back",
+         "note": f"the same calls, each after a {1e3 / rate:g} ms sleep as in the loop: what the loop's 'CPU per tick: solve' is at best on this machine"},
+    ]
+
+
 def run(quick: bool) -> list[dict[str, Any]]:
     """Each rate twice: normal scheduling (the default unit), then the loop thread at
     SCHED_FIFO 50 (the real-time drop-in; skipped where the process may not use it)."""
@@ -137,6 +189,7 @@ def run(quick: bool) -> list[dict[str, Any]]:
                     "median": floor_pct, "p99": floor_pct, "n": fl["n"],
                     "note": f"a do-nothing loop sleeping to absolute deadlines, {duration:g} s, this process alone: {fl['over']} wake-ups "
                             f"that late (a tick starting there misses), wake-up lateness p99 {fl['p99_ms']:.3f} ms, max {fl['max_ms']:.2f} ms"})
+        out += _solve_floor_figures(rate, 200 if quick else 2000)
         s = _scenario(rate, fd, duration, profile=True)
         out += _figures(s, rate, f"{rate:g} Hz", duration, miss_target)
         out += _split_figures(s, rate, f"{rate:g} Hz", floor_pct)
