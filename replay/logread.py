@@ -258,7 +258,7 @@ class FrameReader:
         assert self.cid is not None  # self.chunks is empty without the topic
         idx = c.index[self.cid]
         if self.compact:
-            self._blocks.take(data, idx, lambda t, body: _frames_block_error(f"{self.path}: chunk at {c.start}", t, body))
+            self._blocks.take(data, idx, lambda t, body: block_error(f"{self.path}: chunk at {c.start}", "frame", fmt.decode_frames_block, fmt.CAN_FRAMES_NAME, t, body))
             return
         n = len(idx)
         slow = np.arange(n)
@@ -365,14 +365,15 @@ class BlockBuffer:
         return self.buf, np.asarray(self.starts, np.int64), np.asarray(self.shapes, np.int64)
 
 
-def _frames_block_error(where: str, t: int, body: Any) -> Exception:
-    """The LogError for a CanFrames block that :func:`hexapose.replay.format.frames_block_shape` refused."""
+def block_error(where: str, what: str, decode: Callable[[Any], Any], schema: str, t: int, body: Any) -> Exception:
+    """The LogError for a compact block (`what`: "frame", "tick") whose shape check refused it:
+    the reason `decode` (the block's decoder) gives, else that of the stricter shape check."""
     try:
-        fmt.decode_frames_block(body)
+        decode(body)
     except ValueError as exc:
-        return LogError(f"{where}: malformed frame block at {t} ns: {exc}")
+        return LogError(f"{where}: malformed {what} block at {t} ns: {exc}")
     # the shape check is stricter than the decoder (never for a block the recorder wrote)
-    return LogError(f"{where}: malformed frame block at {t} ns: {fmt.CAN_FRAMES_NAME}: arrays not where CDR puts them")
+    return LogError(f"{where}: malformed {what} block at {t} ns: {schema}: arrays not where CDR puts them")
 
 
 class Log:

@@ -30,8 +30,7 @@ from typing import Any, Callable, TypeGuard
 import numpy as np
 
 from . import format as fmt
-from .logread import BlockBuffer, message_bodies, u64_at
-from .scan import LogError
+from .logread import BlockBuffer, block_error, message_bodies, u64_at
 
 _RECORD_RE = re.compile(
     rb'\{"timestamp":\{"sec":\d++,"nsec":\d++\},"tick":-?\d++,"sample":(-?\d++|null),'
@@ -201,7 +200,7 @@ class SolveReader:
     def _take_compact(self, c: Any, data: Any) -> None:
         idx = c.index.get(self.cid)
         if idx is not None:
-            self._ticks.take(data, idx, lambda t, body: _tick_block_error(f"{self.path}: chunk at {c.start}", t, body))
+            self._ticks.take(data, idx, lambda t, body: block_error(f"{self.path}: chunk at {c.start}", "tick", fmt.decode_ticks_block, fmt.TICKS_NAME, t, body))
         idx = c.index.get(self.tf_cid) if self.tf_cid is not None else None
         if idx is not None:
             match = _TF_RE.fullmatch
@@ -271,16 +270,6 @@ def _decode_ticks(buf: Any, starts: np.ndarray, shapes: np.ndarray) -> dict[str,
         part.setdefault("worst", np.full(n, fmt.NO_CODE, np.uint8))
         parts.append(part)
     return {name: np.concatenate([p[name] for p in parts]) for name, _ in fmt.TICK_COLUMNS}
-
-
-def _tick_block_error(where: str, t: int, body: Any) -> Exception:
-    """The LogError for a Ticks block that :func:`_tick_shape` refused (the decoder's reason)."""
-    try:
-        fmt.decode_ticks_block(body)
-    except ValueError as exc:
-        return LogError(f"{where}: malformed tick block at {t} ns: {exc}")
-    # the shape check is stricter than the decoder (never for a block the recorder wrote)
-    return LogError(f"{where}: malformed tick block at {t} ns: {fmt.TICKS_NAME}: arrays not where CDR puts them")
 
 
 def _compact_columns(cols: dict[str, np.ndarray], tf: list[tuple[int, list[float]]]) -> RecordedSolves:
