@@ -32,6 +32,7 @@ from typing import Any, Sequence
 
 import can
 
+from hexapose.dbc.codec import new_message
 from hexapose.dbc.errors import BusError
 
 log = logging.getLogger(__name__)
@@ -193,8 +194,6 @@ _SO_TIMESTAMPNS = 35
 _TIMESPEC = struct.Struct("@ll")
 _HEADER = struct.Struct("=IB")
 _ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size)
-_new_message = object.__new__
-"""Makes a can.Message without running its __init__ (every slot is set right after)."""
 
 
 class FrameIO:
@@ -315,19 +314,9 @@ class VirtualIO(FrameIO):
         for q in bus.channel:
             if q is own and skip_own:
                 continue
-            c = _new_message(can.Message)
-            c.timestamp = ts
-            c.arbitration_id = msg.arbitration_id
-            c.is_extended_id = msg.is_extended_id
-            c.is_remote_frame = msg.is_remote_frame
-            c.is_error_frame = msg.is_error_frame
-            c.channel = bus.channel_id
-            c.dlc = msg.dlc
-            c.data = bytearray(msg.data)  # the receiver's own bytes, as with deepcopy
-            c.is_fd = msg.is_fd
-            c.is_rx = q is not own
-            c.bitrate_switch = msg.bitrate_switch
-            c.error_state_indicator = msg.error_state_indicator
+            c = new_message(ts, msg.arbitration_id, bytearray(msg.data), msg.is_fd, msg.bitrate_switch,  # the receiver's own bytes, as with deepcopy
+                            msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame, bus.channel_id, q is not own,
+                            msg.error_state_indicator, msg.dlc)
             try:
                 q.put(c, block=True, timeout=None)
             except queue.Full:

@@ -117,22 +117,25 @@ def frame_crc(frame_id: int, data: bytes | bytearray, extended: bool = False) ->
     return crc8_sae_j1850(_id_prefix(frame_id, extended) + bytes(data[1:]))
 
 
-def _message(timestamp: float, arbitration_id: int, data: bytearray, is_fd: bool, brs: bool) -> can.Message:
-    """``can.Message(timestamp=..., arbitration_id=..., is_extended_id=False, data=data, is_fd=...,
-    bitrate_switch=...)`` with every slot set directly (its __init__ was a third of encoding a frame)."""
+def new_message(timestamp: float, arbitration_id: int, data: bytearray, is_fd: bool, brs: bool, is_extended_id: bool = False,
+                is_remote_frame: bool = False, is_error_frame: bool = False, channel: Any = None, is_rx: bool = True,
+                esi: bool = False, dlc: int | None = None) -> can.Message:
+    """``can.Message(timestamp=..., arbitration_id=..., data=data, is_fd=..., bitrate_switch=...,
+    ...)`` with every slot set directly and no checks (its __init__ was a third of encoding a
+    frame); `dlc` defaults to ``len(data)``.  `data` is used as given, not copied."""
     m = _new(can.Message)
     m.timestamp = timestamp
     m.arbitration_id = arbitration_id
-    m.is_extended_id = False
-    m.is_remote_frame = False
-    m.is_error_frame = False
-    m.channel = None
+    m.is_extended_id = is_extended_id
+    m.is_remote_frame = is_remote_frame
+    m.is_error_frame = is_error_frame
+    m.channel = channel
     m.is_fd = is_fd
-    m.is_rx = True
+    m.is_rx = is_rx
     m.bitrate_switch = brs
-    m.error_state_indicator = False
+    m.error_state_indicator = esi
     m.data = data
-    m.dlc = len(data)
+    m.dlc = len(data) if dlc is None else dlc
     return m
 
 
@@ -442,7 +445,7 @@ class Codec:
         for b in data[1:]:
             crc = t[crc ^ b]
         data[0] = (crc ^ 0xFF) ^ crc_xor
-        return _message(0.0 if timestamp is None else timestamp, lay.frame_id, data, lay.is_fd, lay.brs)
+        return new_message(0.0 if timestamp is None else timestamp, lay.frame_id, data, lay.is_fd, lay.brs)
 
     def _raw_for(self, lay: FrameLayout, f: FieldLayout, value: Any) -> tuple[int, bool]:
         """(raw, ok).  Not ok: value missing / did not fit -> SNA (or the nearest limit if no SNA)."""
