@@ -130,6 +130,24 @@ class TickProfile:
         return out
 
 
+def _decision(tick: int, out: TickOutput, t_send: float) -> dict[str, Any]:
+    """The keys of a recorded tick both encodings share (the solver's record comes apart);
+    `tick`: the daemon's tick count, `t_send`: wall-clock s when its frames went out."""
+    return {
+        "tick": tick,
+        "sample": out.sample,
+        "status": out.status,
+        "status_code": out.status_code,
+        "valid": out.valid,
+        "continuity": out.continuity,
+        "fresh": out.fresh,
+        "pose": out.pose.to_dict() if out.pose is not None else None,
+        "solve_time_s": out.solve_time,
+        "latency_s": (t_send - out.newest_rx) if (out.fresh and math.isfinite(out.newest_rx)) else None,
+        "age_s": out.age if math.isfinite(out.age) else None,
+    }
+
+
 class Daemon:
     """One running hexapose daemon.
 
@@ -881,45 +899,20 @@ class Daemon:
 
     def solution_record(self, out: TickOutput, t_send: float) -> dict[str, Any]:
         """The tick's decision as recorded (hexapose.replay's solution topic)."""
+        rec = _decision(self.state.diag.ticks, out, t_send)
         sol = out.solution
-        rec: dict[str, Any] = {
-            "tick": self.state.diag.ticks,
-            "sample": out.sample,
-            "status": out.status,
-            "status_code": out.status_code,
-            "valid": out.valid,
-            "continuity": out.continuity,
-            "fresh": out.fresh,
-            "pose": out.pose.to_dict() if out.pose is not None else None,
-            "solve_time_s": out.solve_time,
-            "latency_s": (t_send - out.newest_rx) if (out.fresh and math.isfinite(out.newest_rx)) else None,
-            "age_s": out.age if math.isfinite(out.age) else None,
-        }
         if sol is not None and out.fresh:
             rec["solution"] = sol.to_dict()
         return rec
 
     def tick_record(self, out: TickOutput, t_send: float) -> dict[str, Any]:
         """:meth:`solution_record` as the compact log keeps it (``[recording] encoding =
-        "compact"``): the same keys, the pose as plain lists, and of the solver's record only its
-        scalars and its degrees of freedom (no candidates, residuals or second copy of the pose:
-        a compact Ticks row and the FrameTransform take none of them, and building them was most
-        of the recording's CPU per tick)."""
+        "compact"``): the same keys, and of the solver's record only its scalars and its
+        degrees of freedom (no candidates, residuals or second copy of the pose: a compact
+        Ticks row and the FrameTransform take none of them, and building them was most of the
+        recording's CPU per tick)."""
+        rec = _decision(self.state.diag.ticks, out, t_send)
         sol = out.solution
-        pose = out.pose
-        rec: dict[str, Any] = {
-            "tick": self.state.diag.ticks,
-            "sample": out.sample,
-            "status": out.status,
-            "status_code": STATUS_CODES[out.status],
-            "valid": out.valid,
-            "continuity": out.continuity,
-            "fresh": out.fresh,
-            "pose": {"position": pose.position.tolist(), "quaternion": pose.quaternion.tolist()} if pose is not None else None,
-            "solve_time_s": out.solve_time,
-            "latency_s": (t_send - out.newest_rx) if (out.fresh and math.isfinite(out.newest_rx)) else None,
-            "age_s": out.age if math.isfinite(out.age) else None,
-        }
         if sol is not None and out.fresh:
             cost, cond = sol.cost, sol.condition
             rec["solution"] = {

@@ -90,7 +90,7 @@ class Pose:
         return dp, ang
 
     def to_dict(self) -> dict[str, Any]:
-        return {"position": [float(x) for x in self.position], "quaternion": [float(x) for x in self.quaternion]}
+        return {"position": self.position.tolist(), "quaternion": self.quaternion.tolist()}  # Python floats, one call each
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "Pose":
