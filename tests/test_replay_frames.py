@@ -142,15 +142,20 @@ def _frames_decodes(body: bytes) -> bool:
     return True
 
 
-def test_many_blocks_decode_as_each_block_alone(tmp_path: Path) -> None:
-    """decode_frames_blocks (one gather per column over many blocks, both data widths) gives
-    exactly the columns of decode_frames_block block by block, concatenated."""
+def _recorded_rx_blocks(tmp_path: Path, n: int, seed: int) -> list[bytes]:
+    """The CanFrames blocks of /can/rx of an FD log of n odd frames, in small chunks."""
     rec = Recorder(tmp_path, fsync=False, fd=True, chunk_seconds=0.01).start()
-    for m, t in _odd_frames(2000, seed=21):
+    for m, t in _odd_frames(n, seed=seed):
         rec.frame_in(m, t)
     rec.close()
     with Log(rec.files[0]) as log:
-        bodies = _blocks(log, fmt.TOPIC_RX)
+        return _blocks(log, fmt.TOPIC_RX)
+
+
+def test_many_blocks_decode_as_each_block_alone(tmp_path: Path) -> None:
+    """decode_frames_blocks (one gather per column over many blocks, both data widths) gives
+    exactly the columns of decode_frames_block block by block, concatenated."""
+    bodies = _recorded_rx_blocks(tmp_path, 2000, 21)
     shapes = [fmt.frames_block_shape(b) for b in bodies]
     assert len(bodies) > 3 and None not in shapes and {w for w, _ in shapes} == {8, 64}  # type: ignore[misc]
     one = [fmt.decode_frames_block(b) for b in bodies]
@@ -167,12 +172,7 @@ def test_many_blocks_decode_as_each_block_alone(tmp_path: Path) -> None:
 def test_block_shape_check_accepts_exactly_what_the_decoder_accepts(tmp_path: Path) -> None:
     """frames_block_shape refuses a block exactly when decode_frames_block raises: every cut of a
     real block, and blocks with a count, the header or the width changed."""
-    rec = Recorder(tmp_path, fsync=False, fd=True, chunk_seconds=0.01).start()
-    for m, t in _odd_frames(300, seed=22):
-        rec.frame_in(m, t)
-    rec.close()
-    with Log(rec.files[0]) as log:
-        bodies = _blocks(log, fmt.TOPIC_RX)
+    bodies = _recorded_rx_blocks(tmp_path, 300, 22)
     rng = np.random.default_rng(0)
     tried = refused = 0
     for body in bodies[:3]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -128,6 +129,18 @@ def test_find_sets_equals_the_dict_lookup() -> None:
     assert got.tolist() == want and 0 < sum(i >= 0 for i in want) < 300
 
 
+def _home_values(g: Any) -> dict[str, float]:
+    """Every sensor reading of geometry `g` at its home pose (no noise), by measurement name."""
+    from hexapose.solvers.ik import inverse_kinematics_batch
+
+    r = inverse_kinematics_batch(g, g.home_position[None, :], np.array([[1.0, 0.0, 0.0, 0.0]]))
+    values = {f"L{i + 1}": float(r["lengths"][0, i]) for i in range(6)}
+    for leg in sorted(g.encoders):
+        for e in g.encoders[leg]:
+            values[f"{e}_{leg}"] = float(r[e][0, leg - 1])
+    return values
+
+
 def test_the_daemons_record_takes_the_pattern_path(tmp_path: Path) -> None:
     """A record built by the daemon's own Daemon.solution_record, written by the Recorder, is cut out by the pattern."""
     from types import SimpleNamespace
@@ -135,16 +148,10 @@ def test_the_daemons_record_takes_the_pattern_path(tmp_path: Path) -> None:
     from hexapose.daemon.loop import TickOutput
     from hexapose.daemon.run import Daemon
     from hexapose.solvers import Geometry, solve
-    from hexapose.solvers.ik import inverse_kinematics_batch
-
     from hexapose.replay.resolve import measurement_of, required_names
 
     g = Geometry.example("general-6-6")
-    r = inverse_kinematics_batch(g, g.home_position[None, :], np.array([[1.0, 0.0, 0.0, 0.0]]))
-    values = {f"L{i + 1}": float(r["lengths"][0, i]) for i in range(6)}
-    for leg in sorted(g.encoders):
-        for e in g.encoders[leg]:
-            values[f"{e}_{leg}"] = float(r[e][0, leg - 1])
+    values = _home_values(g)
     assert set(required_names(g, ())) <= set(values)
     sol = solve(g, measurement_of(g, (), values), "auto")
     out = TickOutput(now=1.0, status=sol.status.value, valid=sol.valid, continuity=False, pose=sol.pose, solution=sol, sample=3,
@@ -267,16 +274,10 @@ def test_the_compact_tick_record_gives_the_same_ticks_row() -> None:
     from hexapose.daemon.loop import TickOutput
     from hexapose.daemon.run import Daemon
     from hexapose.solvers import Geometry, solve
-    from hexapose.solvers.ik import inverse_kinematics_batch
-
     from hexapose.replay.resolve import measurement_of
 
     g = Geometry.example("general-6-6")
-    r = inverse_kinematics_batch(g, g.home_position[None, :], np.array([[1.0, 0.0, 0.0, 0.0]]))
-    values = {f"L{i + 1}": float(r["lengths"][0, i]) for i in range(6)}
-    for leg in sorted(g.encoders):
-        for e in g.encoders[leg]:
-            values[f"{e}_{leg}"] = float(r[e][0, leg - 1])
+    values = _home_values(g)
     sol = solve(g, measurement_of(g, (), values), "auto")
     fake = SimpleNamespace(state=SimpleNamespace(diag=SimpleNamespace(ticks=7)))
     outs = [
