@@ -309,7 +309,7 @@ def _weighted_residuals(lay: _Layout, meas: Array, pred: Array) -> Array:
 
 
 def _chol_solve_T(N: list[list[Array]], g: list[Array]) -> tuple[Array, Array, list[list[Array]]]:
-    """Component-major 6x6 Cholesky solve mirroring kernel.solve_normal; returns (dx (6, M), ok, L)."""
+    """Component-major 6x6 Cholesky solve mirroring kernel.NormalEq.solve; returns (dx (6, M), ok, L)."""
     tol = 1e-14 * np.maximum.reduce([N[i][i] for i in range(6)])
     L: list[list[Array]] = [[None] * 6 for _ in range(6)]  # type: ignore[list-item]
     inv: list[Array] = [None] * 6  # type: ignore[list-item]
@@ -1063,7 +1063,7 @@ def _chol6(N: Array, g: Array) -> tuple[Array, Array]:
 
     N (21, K): the upper triangle packed by rows, N[a, b] (b >= a) = N[_UP[a] + b - a].  Same
     algorithm, order of operations and singularity test as _chol_solve_T /
-    kernel.solve_normal (a pivot <= 1e-14 x the largest diagonal entry: not
+    kernel.NormalEq.solve (a pivot <= 1e-14 x the largest diagonal entry: not
     ok), written as in-place whole-column operations with one scratch column
     (no temporaries, no copies of the factor).
     """

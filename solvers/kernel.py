@@ -17,11 +17,12 @@ The measurement vector of one sample (:class:`Obs`) is ordered L1..L6,
 L7..L9 (passive), then per leg with encoders t1_i, t2_i.  Residuals are
 *measured minus predicted*, weighted by 1/sigma of each sensor.
 
-The sensor model on floats is :func:`linearise` (with :func:`leg_vector` and
-:func:`ujoint_xy`, which the candidate gate :func:`gate_residuals` shares); a
-Gauss-Newton step is :func:`linearise`, :func:`normal_equations` and
-:func:`solve_normal` in sequence.  The loops run over flat per-leg constants
-(``Consts.lenc``, ``axc``) and the per-pattern encoder list ``Obs.encl``.
+The sensor model on floats is :func:`linearise_into` (with :func:`leg_vector`
+and :func:`ujoint_xy`, which the candidate gate :func:`gate_residuals` shares):
+it hands each measurement's residual and Jacobian row to a :class:`Sink`; a
+Gauss-Newton step accumulates them in a :class:`NormalEq` and solves it.  The
+loops run over the per-leg :class:`Joint` constants (``Consts.lenj``) and the
+per-pattern encoder list ``Obs.encl``.
 """
 
 from __future__ import annotations
@@ -225,6 +226,23 @@ def cost(chi2: Any, dof: int) -> Any:
     return _where(chi2 == 0, 0.0, math.inf)
 
 
+def gate_limits(gate: float, gate_kappa: float, gate_length_sigmas: float, condition: Any, rho_max: Any, sigma_length: float, sigma_encoder: float) -> tuple[Any, Any]:
+    """(length limit m, angle limit rad) of the candidate gate (see :meth:`.pipeline.SolverTuning.gate_limits`).
+
+    kappa = gate_kappa max(1, condition) (a non-finite condition counts as 1);
+    sigma_pred = gate_length_sigmas sigma_L + kappa rho_max sigma_E for lengths,
+    kappa sigma_E for angles; the limits are gate sigma_pred.
+    """
+    if isinstance(condition, np.ndarray):
+        kappa = gate_kappa * np.maximum(1.0, np.where(np.isfinite(condition), condition, 1.0))
+        sig_e = kappa * sigma_encoder
+        return gate * (gate_length_sigmas * sigma_length + rho_max * sig_e), gate * sig_e
+    c = float(condition)
+    k = gate_kappa * max(1.0, c if math.isfinite(c) else 1.0)
+    se = k * sigma_encoder
+    return gate * (gate_length_sigmas * sigma_length + float(rho_max) * se), gate * se
+
+
 def refine_scale(shortest_length: Any) -> Any:
     """rho_min (m) of the refinement's second-order stop test: the shortest measured leg, at least 1 mm."""
     return _maximum(1e-3, shortest_length)
@@ -279,8 +297,8 @@ class Consts:
         self.ap: list[Vec] = [tuple(float(x) for x in p.base) for p in g.passive_legs]  # type: ignore[misc]
         self.bp: list[Vec] = [tuple(float(x) for x in p.platform) for p in g.passive_legs]  # type: ignore[misc]
         self.len_range = [(leg.min_length, leg.max_length) for leg in g.legs] + [(p.min_length, p.max_length) for p in g.passive_legs]
-        self.len_lo = [lo for lo, _ in self.len_range]
-        self.len_hi = [hi for _, hi in self.len_range]
+        self.len_lo: list[float] = [float(lo) for lo, _ in self.len_range]
+        self.len_hi: list[float] = [float(hi) for _, hi in self.len_range]
         self.t1_range = [leg.t1_range for leg in g.legs]
         self.t2_range = [leg.t2_range for leg in g.legs]
         s = g.sensors
@@ -290,11 +308,10 @@ class Consts:
         # characteristic length of the platform (m): converts rotation to displacement
         self.ell = max(1e-3, sum(math.sqrt(x * x + y * y + z * z) for x, y, z in self.b) / 6.0)
         # The same joints and axes as flat tuples, unpacked in one step by the hot loops.
-        self.legc: list[tuple[float, ...]] = [a + b for a, b in zip(self.a, self.b)]  # (ax, ay, az, bx, by, bz)
-        self.pasc: list[tuple[float, ...]] = [a + b for a, b in zip(self.ap, self.bp)]
-        self.axc: list[tuple[float, ...]] = [u + v + w for u, v, w in zip(self.u, self.v, self.w)]  # (u, v, w)
-        self.lenc = self.legc + self.pasc  # every length sensor, in Obs order
-        self.lenw = [self.wL] * 6 + [self.wP] * len(self.pasc)  # and its weight 1/sigma
+        # every length sensor's joints, axes and weight, in Obs order (actuated legs, then passive)
+        zero: Vec = (0.0, 0.0, 0.0)
+        self.lenj: list[Joint] = [Joint(a, b, u, v, w, self.wL) for a, b, u, v, w in zip(self.a, self.b, self.u, self.v, self.w)]
+        self.lenj += [Joint(a, b, zero, zero, zero, self.wP) for a, b in zip(self.ap, self.bp)]
         self.pairs: dict[tuple[int, int], Any] = {}
         self.passive: Any = None  # built lazily by methods.passive_consts
         self.extra: dict[Any, Any] = {}  # small per-geometry caches (gate plans, method resolution)
@@ -303,14 +320,33 @@ class Consts:
 _CACHE: "weakref.WeakKeyDictionary[Geometry, Consts]" = weakref.WeakKeyDictionary()
 
 
+class _Last:
+    """The geometry of the last :func:`consts` call and its constants (one machine per daemon: a
+    weak reference compared by identity is cheaper than the weak dictionary's lookup)."""
+
+    def __init__(self) -> None:
+        self.ref: Any = None
+        self.c: Consts | None = None
+
+
+_LAST = _Last()
+
+
 def consts(g: Geometry) -> Consts:
     """The cached :class:`Consts` of geometry `g` (built on first use)."""
+    last = _LAST
+    ref = last.ref
+    if ref is not None and ref() is g:
+        c0 = last.c
+        assert c0 is not None
+        return c0
     try:
-        return _CACHE[g]
+        c = _CACHE[g]
     except KeyError:
         c = Consts(g)
         _CACHE[g] = c
-        return c
+    last.ref, last.c = c.geometry_ref, c
+    return c
 
 
 # --------------------------------------------------------------------------- observations
@@ -373,123 +409,270 @@ def leg_point(C: Consts, i: int, rho: float, t1: float, t2: float) -> Vec:
 
 
 # --------------------------------------------------------------------------- the sensor model on floats
+#
+# Written for the ahead-of-time compiler: the joints are native objects with float fields
+# (:class:`Joint`), the pose is passed as unboxed tuples, and each measurement's weighted residual
+# and row go straight to a :class:`Sink` method with float arguments, so that the compiled step
+# allocates no Python float per Jacobian entry.  Interpreted, the same source is the oracle.
 
 
-def leg_vector(p: Vec, R: Mat, ab: Sequence[float]) -> tuple[float, float, float, float, float, float]:
-    """(d, q) of a leg: q = R b (the platform joint's lever arm), d = p + q - a (joint to joint), base frame, m.
+class Joint:
+    """One leg's constants as floats: base joint a (base frame, m), platform joint b (platform
+    frame, m), the U-joint axes u, v, w (base frame; zero for a passive leg) and the weight
+    1/sigma (1/m) of its length sensor."""
 
-    ab = (ax, ay, az, bx, by, bz): the base joint a (base frame) and the
-    platform joint b (platform frame) of the leg.
-    """
-    ax, ay, az, bx, by, bz = ab
+    def __init__(self, a: Vec, b: Vec, u: Vec, v: Vec, w: Vec, weight: float) -> None:
+        self.ax: float = a[0]
+        self.ay: float = a[1]
+        self.az: float = a[2]
+        self.bx: float = b[0]
+        self.by: float = b[1]
+        self.bz: float = b[2]
+        self.u0: float = u[0]
+        self.u1: float = u[1]
+        self.u2: float = u[2]
+        self.v0: float = v[0]
+        self.v1: float = v[1]
+        self.v2: float = v[2]
+        self.w0: float = w[0]
+        self.w1: float = w[1]
+        self.w2: float = w[2]
+        self.weight: float = weight
+
+
+def leg_vector(jt: Joint, p: Vec, R: Mat) -> tuple[float, float, float, float, float, float, float]:
+    """(d, q, rho) of a leg: q = R b (the platform joint's lever arm), d = p + q - a (joint to joint),
+    base frame, m; rho = |d| (the leg's length)."""
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+    bx, by, bz = jt.bx, jt.by, jt.bz
     qx = r00 * bx + r01 * by + r02 * bz
     qy = r10 * bx + r11 * by + r12 * bz
     qz = r20 * bx + r21 * by + r22 * bz
-    return p[0] + qx - ax, p[1] + qy - ay, p[2] + qz - az, qx, qy, qz
+    dx = p[0] + qx - jt.ax
+    dy = p[1] + qy - jt.ay
+    dz = p[2] + qz - jt.az
+    return dx, dy, dz, qx, qy, qz, math.sqrt(dx * dx + dy * dy + dz * dz)
 
 
-def ujoint_xy(dx: float, dy: float, dz: float, axes: Sequence[float]) -> tuple[float, float, float]:
+def ujoint_xy(jt: Joint, dx: float, dy: float, dz: float) -> tuple[float, float, float]:
     """(X, Y, s) of leg vector d in its U-joint frame: t1 = atan2(Y, X), t2 = atan2(s, sqrt(X^2 + Y^2)).
 
-    axes = (u, v, w) of the leg (9 floats): X = d.w, Y = -d.v, s = d.u.
+    X = d.w, Y = -d.v, s = d.u (the leg's axes).
     """
-    u0, u1, u2, v0, v1, v2, w0, w1, w2 = axes
-    return dx * w0 + dy * w1 + dz * w2, -(dx * v0 + dy * v1 + dz * v2), dx * u0 + dy * u1 + dz * u2
+    return (dx * jt.w0 + dy * jt.w1 + dz * jt.w2, -(dx * jt.v0 + dy * jt.v1 + dz * jt.v2), dx * jt.u0 + dy * jt.u1 + dz * jt.u2)
 
 
-def _row(gx: float, gy: float, gz: float, qx: float, qy: float, qz: float) -> tuple[float, ...]:
-    """Jacobian row w.r.t. (dp, dtheta) of a reading whose gradient w.r.t. d is g: (g, q x g)."""
-    return (gx, gy, gz, qy * gz - qz * gy, qz * gx - qx * gz, qx * gy - qy * gx)
+class Sink:
+    """Receives what :func:`linearise_into` computes, one measurement at a time in Obs order: the
+    weighted residual r and the weighted row (j0..j5) = d(predicted)/d(dp, dtheta)."""
+
+    def add(self, r: float, j0: float, j1: float, j2: float, j3: float, j4: float, j5: float) -> None:
+        raise NotImplementedError
 
 
-def linearise(C: Consts, o: Obs, p: Vec, R: Mat, rows: bool = True) -> tuple[list[float], list[tuple[float, ...]]]:
-    """Weighted residuals and weighted Jacobian rows d(predicted)/d(x) at (p, R).
+class RowList(Sink):
+    """A sink that keeps the rows as 6-tuples (what :func:`linearise` returns)."""
+
+    def __init__(self) -> None:
+        self.rows: list[tuple[float, ...]] = []
+
+    def add(self, r: float, j0: float, j1: float, j2: float, j3: float, j4: float, j5: float) -> None:
+        self.rows.append((j0, j1, j2, j3, j4, j5))
+
+
+def linearise_into(C: Consts, o: Obs, p: Vec, R: Mat, sink: Sink | None) -> list[float]:
+    """Weighted residuals at (p, R), each with its Jacobian row handed to `sink` (none: residuals only).
 
     The one definition of the sensor model on floats (the vectorised one is
     :mod:`.sensors`): length rho = |d|, gradient n = d / rho; t1 = atan2(Y, X),
     gradient -(X v + Y w) / (X^2 + Y^2); t2 = atan2(s, h), h = sqrt(X^2 + Y^2),
-    gradient (h u - (s / h) (d - s u)) / rho^2 (see :func:`ujoint_xy`).
-    x = (dp, dtheta): dp in metres (base frame), dtheta a small rotation vector
-    in the base frame (R <- Rot(dtheta) R).  Rows are 6-tuples, one per
-    measurement, in Obs order; residual = J dx to first order.  Residuals are
-    measured minus predicted, times 1/sigma.  rows=False: residuals only
-    (the rows list is empty).
+    gradient (h u - (s / h) (d - s u)) / rho^2 (see :func:`ujoint_xy`); a row
+    w.r.t. x = (dp, dtheta) of a reading with gradient g w.r.t. d is (g, q x g).
+    dp in metres (base frame), dtheta a small rotation vector in the base frame
+    (R <- Rot(dtheta) R); residual = J dx to first order.  Residuals are
+    measured minus predicted, times 1/sigma, in Obs order.
     """
     res: list[float] = []
-    out: list[tuple[float, ...]] = []
-    legs: list[tuple[float, ...]] = []
-    sqrt, atan2 = math.sqrt, math.atan2
-    L = o.L + o.P if o.P else o.L
-    for k, (ab, w) in enumerate(zip(C.lenc, C.lenw)):
-        dx, dy, dz, qx, qy, qz = v = leg_vector(p, R, ab)
-        rho = sqrt(dx * dx + dy * dy + dz * dz)
-        if k < 6:
-            legs.append(v + (rho,))
-        elif k >= len(L):
-            break
-        res.append((L[k] - rho) * w)
-        if rows:
+    L = o.L
+    nL = len(L)
+    P = o.P
+    nlen = 6 + len(P)
+    joints = C.lenj
+    for k in range(nlen):
+        jt = joints[k]
+        dx, dy, dz, qx, qy, qz, rho = leg_vector(jt, p, R)
+        w = jt.weight
+        r = ((L[k] if k < nL else P[k - nL]) - rho) * w
+        res.append(r)
+        if sink is not None:
             f = w / rho
-            out.append(_row(dx * f, dy * f, dz * f, qx, qy, qz))
+            gx, gy, gz = dx * f, dy * f, dz * f
+            sink.add(r, gx, gy, gz, qy * gz - qz * gy, qz * gx - qx * gz, qx * gy - qy * gx)
     wE = C.wE
     enc = o.enc
     for i, has2 in o.encl:
         e = enc[i]
-        dx, dy, dz, qx, qy, qz, rho = legs[i]
-        X, Y, s = ujoint_xy(dx, dy, dz, C.axc[i])
+        assert e is not None
+        jt = joints[i]
+        dx, dy, dz, qx, qy, qz, rho = leg_vector(jt, p, R)
+        X, Y, s = ujoint_xy(jt, dx, dy, dz)
         hh = max(X * X + Y * Y, 1e-300)
-        t = e[0] - atan2(Y, X)  # type: ignore[index]
-        res.append((t if -math.pi < t <= math.pi else wrap(t)) * wE)
-        if rows:
-            u0, u1, u2, v0, v1, v2, w0, w1, w2 = C.axc[i]
+        t = e[0] - math.atan2(Y, X)
+        r = (t if -math.pi < t <= math.pi else wrap(t)) * wE
+        res.append(r)
+        if sink is not None:
             f = -wE / hh
-            out.append(_row(f * (X * v0 + Y * w0), f * (X * v1 + Y * w1), f * (X * v2 + Y * w2), qx, qy, qz))
+            gx = f * (X * jt.v0 + Y * jt.w0)
+            gy = f * (X * jt.v1 + Y * jt.w1)
+            gz = f * (X * jt.v2 + Y * jt.w2)
+            sink.add(r, gx, gy, gz, qy * gz - qz * gy, qz * gx - qx * gz, qx * gy - qy * gx)
         if has2:
-            h = sqrt(hh)
-            res.append((e[1] - atan2(s, h)) * wE)  # type: ignore[index,operator]
-            if rows:
+            t2 = e[1]
+            assert t2 is not None
+            h = math.sqrt(hh)
+            r = (t2 - math.atan2(s, h)) * wE
+            res.append(r)
+            if sink is not None:
                 f1 = wE * h / (rho * rho)
                 f2 = wE * s / (h * rho * rho)
-                out.append(_row(f1 * u0 - f2 * (dx - s * u0), f1 * u1 - f2 * (dy - s * u1), f1 * u2 - f2 * (dz - s * u2), qx, qy, qz))
-    return res, out
+                gx = f1 * jt.u0 - f2 * (dx - s * jt.u0)
+                gy = f1 * jt.u1 - f2 * (dy - s * jt.u1)
+                gz = f1 * jt.u2 - f2 * (dz - s * jt.u2)
+                sink.add(r, gx, gy, gz, qy * gz - qz * gy, qz * gx - qx * gz, qx * gy - qy * gx)
+    return res
+
+
+def linearise(C: Consts, o: Obs, p: Vec, R: Mat, rows: bool = True) -> tuple[list[float], list[tuple[float, ...]]]:
+    """Weighted residuals and weighted Jacobian rows (6-tuples, one per measurement) at (p, R),
+    as :func:`linearise_into` defines them; rows=False: residuals only (the rows list is empty)."""
+    if not rows:
+        return linearise_into(C, o, p, R, None), []
+    sink = RowList()
+    res = linearise_into(C, o, p, R, sink)
+    return res, sink.rows
 
 
 def residuals(C: Consts, o: Obs, p: Vec, R: Mat) -> list[float]:
-    """Weighted residuals (measured - predicted) / sigma, in Obs order (:func:`linearise` without rows)."""
-    return linearise(C, o, p, R, rows=False)[0]
+    """Weighted residuals (measured - predicted) / sigma, in Obs order (:func:`linearise_into` without rows)."""
+    return linearise_into(C, o, p, R, None)
 
 
-def normal_equations(res: Sequence[float], rows: Sequence[Sequence[float]]) -> tuple[list[list[float]], list[float]]:
-    """N = J^T J (6x6, full) and g = J^T r."""
-    n00 = n01 = n02 = n03 = n04 = n05 = 0.0
-    n11 = n12 = n13 = n14 = n15 = 0.0
-    n22 = n23 = n24 = n25 = 0.0
-    n33 = n34 = n35 = 0.0
-    n44 = n45 = 0.0
-    n55 = 0.0
-    g0 = g1 = g2 = g3 = g4 = g5 = 0.0
-    for (j0, j1, j2, j3, j4, j5), r in zip(rows, res):
-        n00 += j0 * j0; n01 += j0 * j1; n02 += j0 * j2; n03 += j0 * j3; n04 += j0 * j4; n05 += j0 * j5
-        n11 += j1 * j1; n12 += j1 * j2; n13 += j1 * j3; n14 += j1 * j4; n15 += j1 * j5
-        n22 += j2 * j2; n23 += j2 * j3; n24 += j2 * j4; n25 += j2 * j5
-        n33 += j3 * j3; n34 += j3 * j4; n35 += j3 * j5
-        n44 += j4 * j4; n45 += j4 * j5
-        n55 += j5 * j5
-        g0 += j0 * r; g1 += j1 * r; g2 += j2 * r; g3 += j3 * r; g4 += j4 * r; g5 += j5 * r  # fmt: skip
-    N = [
-        [n00, n01, n02, n03, n04, n05],
-        [n01, n11, n12, n13, n14, n15],
-        [n02, n12, n22, n23, n24, n25],
-        [n03, n13, n23, n33, n34, n35],
-        [n04, n14, n24, n34, n44, n45],
-        [n05, n15, n25, n35, n45, n55],
-    ]
-    return N, [g0, g1, g2, g3, g4, g5]
+class NormalEq(Sink):
+    """The normal equations N = J^T J (6x6, upper triangle kept) and g = J^T r of the rows added,
+    and their Cholesky solve."""
+
+    def __init__(self) -> None:
+        self.n00 = self.n01 = self.n02 = self.n03 = self.n04 = self.n05 = 0.0
+        self.n11 = self.n12 = self.n13 = self.n14 = self.n15 = 0.0
+        self.n22 = self.n23 = self.n24 = self.n25 = 0.0
+        self.n33 = self.n34 = self.n35 = 0.0
+        self.n44 = self.n45 = 0.0
+        self.n55 = 0.0
+        self.g0 = self.g1 = self.g2 = self.g3 = self.g4 = self.g5 = 0.0
+
+    def add(self, r: float, j0: float, j1: float, j2: float, j3: float, j4: float, j5: float) -> None:
+        self.n00 += j0 * j0; self.n01 += j0 * j1; self.n02 += j0 * j2; self.n03 += j0 * j3; self.n04 += j0 * j4; self.n05 += j0 * j5
+        self.n11 += j1 * j1; self.n12 += j1 * j2; self.n13 += j1 * j3; self.n14 += j1 * j4; self.n15 += j1 * j5
+        self.n22 += j2 * j2; self.n23 += j2 * j3; self.n24 += j2 * j4; self.n25 += j2 * j5
+        self.n33 += j3 * j3; self.n34 += j3 * j4; self.n35 += j3 * j5
+        self.n44 += j4 * j4; self.n45 += j4 * j5
+        self.n55 += j5 * j5
+        self.g0 += j0 * r; self.g1 += j1 * r; self.g2 += j2 * r; self.g3 += j3 * r; self.g4 += j4 * r; self.g5 += j5 * r  # fmt: skip
+
+    def gradient(self) -> list[float]:
+        """g = J^T r."""
+        return [self.g0, self.g1, self.g2, self.g3, self.g4, self.g5]
+
+    def matrix(self) -> list[list[float]]:
+        """N = J^T J, full 6x6."""
+        return [
+            [self.n00, self.n01, self.n02, self.n03, self.n04, self.n05],
+            [self.n01, self.n11, self.n12, self.n13, self.n14, self.n15],
+            [self.n02, self.n12, self.n22, self.n23, self.n24, self.n25],
+            [self.n03, self.n13, self.n23, self.n33, self.n34, self.n35],
+            [self.n04, self.n14, self.n24, self.n34, self.n44, self.n45],
+            [self.n05, self.n15, self.n25, self.n35, self.n45, self.n55],
+        ]
+
+    def solve(self, factor: bool = False) -> tuple[list[float] | None, list[list[float]] | None]:
+        """x = N^-1 g and (factor=True) the Cholesky factor of N; (None, None) when singular.
+
+        A pivot below 1e-14 times the largest diagonal entry counts as
+        singular.  Straight-line code: about 4x faster than the loop form at n = 6.
+        """
+        tol = 1e-14 * max(self.n00, self.n11, self.n22, self.n33, self.n44, self.n55)
+        s = self.n00
+        if s <= tol:
+            return None, None
+        l00 = math.sqrt(s)
+        i0 = 1.0 / l00
+        l10 = self.n01 * i0
+        l20 = self.n02 * i0
+        l30 = self.n03 * i0
+        l40 = self.n04 * i0
+        l50 = self.n05 * i0
+        s = self.n11 - l10 * l10
+        if s <= tol:
+            return None, None
+        l11 = math.sqrt(s)
+        i1 = 1.0 / l11
+        l21 = (self.n12 - l20 * l10) * i1
+        l31 = (self.n13 - l30 * l10) * i1
+        l41 = (self.n14 - l40 * l10) * i1
+        l51 = (self.n15 - l50 * l10) * i1
+        s = self.n22 - l20 * l20 - l21 * l21
+        if s <= tol:
+            return None, None
+        l22 = math.sqrt(s)
+        i2 = 1.0 / l22
+        l32 = (self.n23 - l30 * l20 - l31 * l21) * i2
+        l42 = (self.n24 - l40 * l20 - l41 * l21) * i2
+        l52 = (self.n25 - l50 * l20 - l51 * l21) * i2
+        s = self.n33 - l30 * l30 - l31 * l31 - l32 * l32
+        if s <= tol:
+            return None, None
+        l33 = math.sqrt(s)
+        i3 = 1.0 / l33
+        l43 = (self.n34 - l40 * l30 - l41 * l31 - l42 * l32) * i3
+        l53 = (self.n35 - l50 * l30 - l51 * l31 - l52 * l32) * i3
+        s = self.n44 - l40 * l40 - l41 * l41 - l42 * l42 - l43 * l43
+        if s <= tol:
+            return None, None
+        l44 = math.sqrt(s)
+        i4 = 1.0 / l44
+        l54 = (self.n45 - l50 * l40 - l51 * l41 - l52 * l42 - l53 * l43) * i4
+        s = self.n55 - l50 * l50 - l51 * l51 - l52 * l52 - l53 * l53 - l54 * l54
+        if s <= tol:
+            return None, None
+        l55 = math.sqrt(s)
+        i5 = 1.0 / l55
+        y0 = self.g0 * i0
+        y1 = (self.g1 - l10 * y0) * i1
+        y2 = (self.g2 - l20 * y0 - l21 * y1) * i2
+        y3 = (self.g3 - l30 * y0 - l31 * y1 - l32 * y2) * i3
+        y4 = (self.g4 - l40 * y0 - l41 * y1 - l42 * y2 - l43 * y3) * i4
+        y5 = (self.g5 - l50 * y0 - l51 * y1 - l52 * y2 - l53 * y3 - l54 * y4) * i5
+        x5 = y5 * i5
+        x4 = (y4 - l54 * x5) * i4
+        x3 = (y3 - l43 * x4 - l53 * x5) * i3
+        x2 = (y2 - l32 * x3 - l42 * x4 - l52 * x5) * i2
+        x1 = (y1 - l21 * x2 - l31 * x3 - l41 * x4 - l51 * x5) * i1
+        x0 = (y0 - l10 * x1 - l20 * x2 - l30 * x3 - l40 * x4 - l50 * x5) * i0
+        if not factor:
+            return [x0, x1, x2, x3, x4, x5], None
+        return [x0, x1, x2, x3, x4, x5], [[l00, 0.0, 0.0, 0.0, 0.0, 0.0], [l10, l11, 0.0, 0.0, 0.0, 0.0], [l20, l21, l22, 0.0, 0.0, 0.0], [l30, l31, l32, l33, 0.0, 0.0], [l40, l41, l42, l43, l44, 0.0], [l50, l51, l52, l53, l54, l55]]
+
+
+def normal_equations(res: Sequence[float], rows: Sequence[Sequence[float]]) -> NormalEq:
+    """The :class:`NormalEq` of residuals and rows given as lists (the diagnosis' re-fits)."""
+    ne = NormalEq()
+    for row, r in zip(rows, res):
+        ne.add(r, row[0], row[1], row[2], row[3], row[4], row[5])
+    return ne
 
 
 def leverages(Lm: list[list[float]], rows: Sequence[Sequence[float]]) -> list[float]:
-    """Diagonal of the hat matrix J (J^T J)^-1 J^T, one per row."""
+    """Diagonal of the hat matrix J (J^T J)^-1 J^T, one per row (Lm: the Cholesky factor of J^T J)."""
     out = []
     for row in rows:
         # h = row^T N^-1 row = |L^-1 row|^2
@@ -502,91 +685,14 @@ def leverages(Lm: list[list[float]], rows: Sequence[Sequence[float]]) -> list[fl
     return out
 
 
-# Generated straight-line code (no loops: about 4x faster than the loop form at n = 6).
-
-def _chol_solve6(N, g, tol):
-    """Unrolled Cholesky solve of the 6x6 SPD system N x = g; returns (x, factor) or (None, None)."""
-    n0 = N[0]; n1 = N[1]; n2 = N[2]; n3 = N[3]; n4 = N[4]; n5 = N[5]
-    s = n0[0]
-    if s <= tol:
-        return None, None
-    l00 = math.sqrt(s)
-    i0 = 1.0 / l00
-    l10 = (n1[0]) * i0
-    l20 = (n2[0]) * i0
-    l30 = (n3[0]) * i0
-    l40 = (n4[0]) * i0
-    l50 = (n5[0]) * i0
-    s = n1[1] - l10 * l10
-    if s <= tol:
-        return None, None
-    l11 = math.sqrt(s)
-    i1 = 1.0 / l11
-    l21 = (n2[1] - l20 * l10) * i1
-    l31 = (n3[1] - l30 * l10) * i1
-    l41 = (n4[1] - l40 * l10) * i1
-    l51 = (n5[1] - l50 * l10) * i1
-    s = n2[2] - l20 * l20 - l21 * l21
-    if s <= tol:
-        return None, None
-    l22 = math.sqrt(s)
-    i2 = 1.0 / l22
-    l32 = (n3[2] - l30 * l20 - l31 * l21) * i2
-    l42 = (n4[2] - l40 * l20 - l41 * l21) * i2
-    l52 = (n5[2] - l50 * l20 - l51 * l21) * i2
-    s = n3[3] - l30 * l30 - l31 * l31 - l32 * l32
-    if s <= tol:
-        return None, None
-    l33 = math.sqrt(s)
-    i3 = 1.0 / l33
-    l43 = (n4[3] - l40 * l30 - l41 * l31 - l42 * l32) * i3
-    l53 = (n5[3] - l50 * l30 - l51 * l31 - l52 * l32) * i3
-    s = n4[4] - l40 * l40 - l41 * l41 - l42 * l42 - l43 * l43
-    if s <= tol:
-        return None, None
-    l44 = math.sqrt(s)
-    i4 = 1.0 / l44
-    l54 = (n5[4] - l50 * l40 - l51 * l41 - l52 * l42 - l53 * l43) * i4
-    s = n5[5] - l50 * l50 - l51 * l51 - l52 * l52 - l53 * l53 - l54 * l54
-    if s <= tol:
-        return None, None
-    l55 = math.sqrt(s)
-    i5 = 1.0 / l55
-    y0 = (g[0]) * i0
-    y1 = (g[1] - l10 * y0) * i1
-    y2 = (g[2] - l20 * y0 - l21 * y1) * i2
-    y3 = (g[3] - l30 * y0 - l31 * y1 - l32 * y2) * i3
-    y4 = (g[4] - l40 * y0 - l41 * y1 - l42 * y2 - l43 * y3) * i4
-    y5 = (g[5] - l50 * y0 - l51 * y1 - l52 * y2 - l53 * y3 - l54 * y4) * i5
-    x5 = (y5) * i5
-    x4 = (y4 - l54 * x5) * i4
-    x3 = (y3 - l43 * x4 - l53 * x5) * i3
-    x2 = (y2 - l32 * x3 - l42 * x4 - l52 * x5) * i2
-    x1 = (y1 - l21 * x2 - l31 * x3 - l41 * x4 - l51 * x5) * i1
-    x0 = (y0 - l10 * x1 - l20 * x2 - l30 * x3 - l40 * x4 - l50 * x5) * i0
-    return [x0, x1, x2, x3, x4, x5], [[l00, 0.0, 0.0, 0.0, 0.0, 0.0], [l10, l11, 0.0, 0.0, 0.0, 0.0], [l20, l21, l22, 0.0, 0.0, 0.0], [l30, l31, l32, l33, 0.0, 0.0], [l40, l41, l42, l43, l44, 0.0], [l50, l51, l52, l53, l54, l55]]
+def gate_plan(C: Consts, items: Sequence[tuple[int, int, int]]) -> list[tuple[int, int, int]]:
+    """Measurements to gate, as :func:`gate_residuals` reads them: (column in Obs order, kind, index)
+    with kind 0 = actuated length of leg index, 1 = passive length, 2 = t1 of leg index, 3 = t2 of
+    leg index."""
+    return [(col, kind, i) for col, kind, i in items]
 
 
-def solve_normal(N: list[list[float]], g: Sequence[float]) -> tuple[list[float] | None, list[list[float]] | None]:
-    """x = N^-1 g for the 6x6 normal matrix and its Cholesky factor; (None, None) when singular.
-
-    A pivot below 1e-14 times the largest diagonal entry counts as singular.
-    """
-    tol = 1e-14 * max(N[0][0], N[1][1], N[2][2], N[3][3], N[4][4], N[5][5])
-    return _chol_solve6(N, g, tol)  # type: ignore[no-any-return]
-
-
-def gate_plan(C: Consts, items: Sequence[tuple[int, int, int]]) -> list[tuple[Any, ...]]:
-    """Measurements to gate, as :func:`gate_residuals` reads them.
-
-    items: (column in Obs order, kind, index) with kind 0 = actuated length
-    of leg index, 1 = passive length, 2 = t1 of leg index, 3 = t2 of leg
-    index; the joint centres (a, b) of the leg are appended to each.
-    """
-    return [(col, kind, i) + (C.pasc[i] if kind == 1 else C.legc[i]) for col, kind, i in items]
-
-
-def gate_residuals(C: Consts, o: Obs, p: Vec, R: Mat, plan: Sequence[tuple[Any, ...]], lim_l: float, lim_e: float) -> tuple[list[float], float] | None:
+def gate_residuals(C: Consts, o: Obs, p: Vec, R: Mat, plan: list[tuple[int, int, int]], lim_l: float, lim_e: float) -> tuple[list[float], float] | None:
     """The selected measurements' misfit at (p, R) against per-kind limits (the candidate gate).
 
     plan: from :func:`gate_plan`.  lim_l (m) applies to lengths (kinds 0
@@ -595,28 +701,39 @@ def gate_residuals(C: Consts, o: Obs, p: Vec, R: Mat, plan: Sequence[tuple[Any, 
     of all o.n measurements, zeros elsewhere; the sum of their squares).
     Residuals are measured minus predicted, as in :func:`residuals`.
     """
-    sqrt = math.sqrt
     far = False
-    got = []
-    for col, kind, i, *ab in plan:
-        dx, dy, dz, _, _, _ = leg_vector(p, R, ab)
+    cols: list[int] = []
+    got: list[float] = []
+    joints = C.lenj
+    for col, kind, i in plan:
+        jt = joints[6 + i] if kind == 1 else joints[i]
+        dx, dy, dz, _, _, _, rho = leg_vector(jt, p, R)
         if kind < 2:  # a length (actuated, passive)
-            r = (o.L[i] if kind == 0 else o.P[i]) - sqrt(dx * dx + dy * dy + dz * dz)
-            w = C.wL if kind == 0 else C.wP
+            r = (o.L[i] if kind == 0 else o.P[i]) - rho
             lim = lim_l
+            rw = r * jt.weight
         else:
-            X, Y, s = ujoint_xy(dx, dy, dz, C.axc[i])
+            X, Y, s = ujoint_xy(jt, dx, dy, dz)
             e = o.enc[i]
-            r = wrap(e[0] - math.atan2(Y, X)) if kind == 2 else e[1] - math.atan2(s, sqrt(X * X + Y * Y))  # type: ignore[index,operator]
-            w = C.wE
+            assert e is not None
+            if kind == 2:
+                r = wrap(e[0] - math.atan2(Y, X))
+            else:
+                t2 = e[1]
+                assert t2 is not None
+                r = t2 - math.atan2(s, math.sqrt(X * X + Y * Y))
             lim = lim_e
-        got.append((col, r * w))
+            rw = r * C.wE
+        cols.append(col)
+        got.append(rw)
         if abs(r) > lim:
             far = True
     if not far:
         return None
     out = [0.0] * o.n
-    for col, rw in got:
-        out[col] = rw
+    ss = 0.0
+    for k in range(len(cols)):
+        out[cols[k]] = got[k]
+        ss += got[k] * got[k]
     # = sum of squares over `out`: the zeros add nothing, exactly
-    return out, sum([rw * rw for _, rw in got])
+    return out, ss

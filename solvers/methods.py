@@ -388,8 +388,8 @@ def _length_misfit(C: Consts, o: Obs, p: Vec, R: Mat, skip: tuple[int, ...]) -> 
     for k in range(6):
         if k in skip:
             continue
-        dx, dy, dz, _, _, _ = leg_vector(p, R, C.legc[k])
-        s += (math.sqrt(dx * dx + dy * dy + dz * dz) - o.L[k]) ** 2
+        rho = leg_vector(C.lenj[k], p, R)[6]
+        s += (rho - o.L[k]) ** 2
     return s
 
 

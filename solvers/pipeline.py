@@ -18,14 +18,12 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
-import numpy as np
 
 from . import kernel as K
 from .kernel import (  # the decision rules, re-exported (see below)
     ambiguous, branch_radius, cost, diverged, inconsistent, largest_residual, left_branch, refine_converged, refine_scale,
     score, second_better, singular, step_norm,
 )
-from .rotation import Array
 
 __all__ = [
     "DEFAULT_TUNING", "Diagnosis", "SolverTuning", "ambiguous", "branch_radius", "cost", "diagnose", "diverged", "inconsistent",
@@ -103,14 +101,7 @@ class SolverTuning:
         rho_max: the longest measured leg (m).  Floats for one set, or (M,)
         arrays of conditions and rho_max for the batch's columns.
         """
-        kappa: Array | float
-        if isinstance(condition, np.ndarray):
-            kappa = self.gate_kappa * np.maximum(1.0, np.where(np.isfinite(condition), condition, 1.0))
-        else:
-            kappa = self.gate_kappa * max(1.0, condition if math.isfinite(condition) else 1.0)
-        sig_e = kappa * sigma_encoder
-        sig_l = self.gate_length_sigmas * sigma_length + rho_max * sig_e
-        return self.gate * sig_l, self.gate * sig_e
+        return K.gate_limits(self.gate, self.gate_kappa, self.gate_length_sigmas, condition, rho_max, sigma_length, sigma_encoder)
 
 
 DEFAULT_TUNING = SolverTuning()
@@ -153,7 +144,7 @@ def _fit(C: K.Consts, o: K.Obs, p: K.Vec, R: K.Mat, drop: int | None, iters: int
             fit_res = list(res)
             fit_rows = list(rows)
             fit_res[drop], fit_rows[drop] = 0.0, zero
-        dx, chol = K.solve_normal(*K.normal_equations(fit_res, fit_rows))
+        dx, chol = K.normal_equations(fit_res, fit_rows).solve(factor=True)
         if dx is None or _ == iters:
             return p, R, res, rows, chol
         p = (p[0] + dx[0], p[1] + dx[1], p[2] + dx[2])
@@ -166,7 +157,7 @@ def _fit(C: K.Consts, o: K.Obs, p: K.Vec, R: K.Mat, drop: int | None, iters: int
     if drop is not None:
         fit_res, fit_rows = list(res), list(rows)
         fit_res[drop], fit_rows[drop] = 0.0, zero
-    return p, R, res, rows, K.solve_normal(*K.normal_equations(fit_res, fit_rows))[1]
+    return p, R, res, rows, K.normal_equations(fit_res, fit_rows).solve(factor=True)[1]
 
 
 def _w_test(res: Sequence[float], rows: Sequence[Sequence[float]], chol: Any) -> tuple[int, float]:

@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import functools
 import math
-import operator
 from typing import Sequence
 
 import numpy as np
@@ -135,34 +134,52 @@ def _weights(C: K.Consts, o: K.Obs) -> list[float]:
     return w  # type: ignore[no-any-return]
 
 
-class _Lin:
+class _Cand:
+    """A scored candidate pose (p, R): its weighted residuals, Gauss-Newton step dx (None: not
+    linearised or singular), |r|^2, linearised chi2 after the step, the step's size (m) and score."""
+
+    __slots__ = ("p", "R", "res", "dx", "rr", "chi2_lin", "step", "score")
+
+    def __init__(self, p: K.Vec, R: K.Mat, res: list[float], dx: list[float] | None, rr: float, chi2_lin: float, step: float) -> None:
+        self.p: K.Vec = p
+        self.R: K.Mat = R
+        self.res: list[float] = res
+        self.dx: list[float] | None = dx
+        self.rr: float = rr
+        self.chi2_lin: float = chi2_lin
+        self.step: float = step
+        self.score: float = chi2_lin
+
+
+def _sumsq(xs: list[float]) -> float:
+    s = 0.0
+    for x in xs:
+        s += x * x
+    return s
+
+
+class _Lin(_Cand):
     """One candidate linearised over all measurements: its weighted residuals, step and scores.
 
-    One weighted Gauss-Newton step: :func:`.kernel.linearise`, the normal
-    equations and their Cholesky solve.
+    One weighted Gauss-Newton step: :func:`.kernel.linearise_into` the normal
+    equations (:class:`.kernel.NormalEq`) and their Cholesky solve.
     """
 
-    __slots__ = ("C", "o", "p", "R", "res", "dx", "rr", "chi2_lin", "step", "score")
+    __slots__ = ()
 
     def __init__(self, C: K.Consts, o: K.Obs, p: K.Vec, R: K.Mat):
-        self.C, self.o, self.p, self.R = C, o, p, R
-        self.res, rows = K.linearise(C, o, p, R)
-        N, g = K.normal_equations(self.res, rows)
-        dx = K.solve_normal(N, g)[0]
-        rr = sum(map(operator.mul, self.res, self.res))
-        gdx = 0.0 if dx is None else sum(map(operator.mul, g, dx))
-        self.rr = rr
-        self.dx = dx
+        ne = K.NormalEq()
+        res = K.linearise_into(C, o, p, R, ne)
+        dx: list[float] | None = ne.solve()[0]
+        rr = _sumsq(res)
         if dx is None:
-            self.chi2_lin = rr
-            self.step = math.inf
+            super().__init__(p, R, res, None, rr, rr, math.inf)
         else:
-            self.chi2_lin = max(0.0, rr - gdx)
-            self.step = _step_norm(C, dx)
-        self.score = self.chi2_lin
+            gdx = ne.g0 * dx[0] + ne.g1 * dx[1] + ne.g2 * dx[2] + ne.g3 * dx[3] + ne.g4 * dx[4] + ne.g5 * dx[5]
+            super().__init__(p, R, res, dx, rr, max(0.0, rr - gdx), _step_norm(C, dx))
 
 
-def _refine(C: K.Consts, o: K.Obs, lin: "_Lin | _Raw", radius: float, max_iter: int, tol: float) -> tuple[K.Vec, K.Mat, int, bool, str]:
+def _refine(C: K.Consts, o: K.Obs, lin: _Cand, radius: float, max_iter: int, tol: float) -> tuple[K.Vec, K.Mat, int, bool, str]:
     """Gauss-Newton from lin's candidate; returns (p, R, iterations, kept, note)."""
     start = (lin.p, lin.R)
     p, R = lin.p, lin.R
@@ -188,20 +205,18 @@ def _refine(C: K.Consts, o: K.Obs, lin: "_Lin | _Raw", radius: float, max_iter: 
     return p, R, it, True, ""
 
 
-class _Raw:
+class _Raw(_Cand):
     """A candidate scored by its raw residuals only (clearly not a fit; see :func:`_gated`)."""
 
-    __slots__ = ("p", "R", "res", "dx", "rr", "chi2_lin", "step", "score")
+    __slots__ = ()
 
     def __init__(self, p: K.Vec, R: K.Mat, res: list[float], rr: float | None = None):
         """res: weighted residuals; rr: sum of their squares when already known."""
-        self.p, self.R, self.res = p, R, res
-        self.dx = None
-        self.rr = self.chi2_lin = self.score = sum(r * r for r in res) if rr is None else rr
-        self.step = math.inf
+        r2 = _sumsq(res) if rr is None else rr
+        super().__init__(p, R, res, None, r2, r2, math.inf)
 
 
-def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, tu: SolverTuning, ensure_one: bool = True) -> list:
+def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, tu: SolverTuning, ensure_one: bool = True) -> list[_Cand]:
     """Score several candidates; only the plausible ones are linearised (the costly part).
 
     A candidate's unused measurements are compared with the uncertainty the
@@ -223,11 +238,11 @@ def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, tu: SolverTuning, ensure_o
         if len(C.extra) > 4096:
             C.extra.clear()
         items = C.extra[key] = K.gate_plan(C, items)
-    lim_l, lim_e = tu.gate_limits(cf.condition, max(o.L), 1.0 / C.wL, 1.0 / C.wE)
-    raws: list[_Raw | None] = []
+    lim_l, lim_e = K.gate_limits(tu.gate, tu.gate_kappa, tu.gate_length_sigmas, cf.condition, max(o.L), 1.0 / C.wL, 1.0 / C.wE)
+    raws: list[_Cand | None] = []
     for p, R in cf.candidates:
         far = K.gate_residuals(C, o, p, R, items, lim_l, lim_e)
-        raws.append(None if far is None else _Raw(p, R, *far))
+        raws.append(None if far is None else _Raw(p, R, far[0], far[1]))
     if ensure_one and None not in raws:
         # the best raw one (the first on ties) is linearised
         b = 0
@@ -235,7 +250,14 @@ def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, tu: SolverTuning, ensure_o
             if K.second_better(raws[b].rr, raws[k].rr):  # type: ignore[union-attr]
                 b = k
         raws[b] = None
-    return [r if r is not None else _Lin(C, o, *cf.candidates[k]) for k, r in enumerate(raws)]
+    out: list[_Cand] = []
+    for k, r in enumerate(raws):
+        if r is None:
+            p, R = cf.candidates[k]
+            out.append(_Lin(C, o, p, R))
+        else:
+            out.append(r)
+    return out
 
 
 _GATE_KIND = {"length": 0, "passive": 1, "t1": 2, "t2": 3}
@@ -251,7 +273,7 @@ def _radius2(C: K.Consts, a: tuple[K.Vec, K.Mat], b: tuple[K.Vec, K.Mat], max_mo
     return K.branch_radius(sep, max_move)  # type: ignore[no-any-return]
 
 
-def _pick_root(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, pair: list[tuple[K.Vec, K.Mat]], tu: SolverTuning) -> "_Lin | _Raw":
+def _pick_root(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, pair: list[tuple[K.Vec, K.Mat]], tu: SolverTuning) -> _Cand:
     """three_angles: of the two rotation roots found for one B_j, the one with the better weighted score."""
     two = _gated(C, o, Mth.ClosedForm(list(pair), cf.used, cf.condition), tu, ensure_one=False)
     rad = _radius2(C, pair[0], pair[1], tu.max_move)
@@ -352,9 +374,13 @@ def _resolve(geometry: Geometry, C: K.Consts, o: K.Obs, method: str, legs: Seque
 
 def _in_ranges(C: K.Consts, o: K.Obs) -> bool:
     """True when every reading is within its range (the fast test; _check_ranges says which is not)."""
-    L = o.L + o.P if o.P else o.L
-    if not (all(map(operator.le, C.len_lo, L)) and all(map(operator.le, L, C.len_hi))):
-        return False
+    len_lo, len_hi = C.len_lo, C.len_hi
+    L, P = o.L, o.P
+    nL = len(L)
+    for k in range(nL + len(P)):
+        x = L[k] if k < nL else P[k - nL]
+        if not len_lo[k] <= x <= len_hi[k]:
+            return False
     enc = o.enc
     t1r, t2r = C.t1_range, C.t2_range
     for i, has2 in o.encl:
@@ -475,7 +501,8 @@ def select(C: K.Consts, o: K.Obs, method: str, cf: Mth.ClosedForm, refine: bool,
                     b = k
             lins[b] = _Lin(C, o, lins[b].p, lins[b].R)
     elif len(cf.candidates) == 1:
-        lins = [_Lin(C, o, *cf.candidates[0])]
+        p0, R0 = cf.candidates[0]
+        lins = [_Lin(C, o, p0, R0)]
     else:
         lins = _gated(C, o, cf, tu)
     n = len(lins)
@@ -507,8 +534,11 @@ def select(C: K.Consts, o: K.Obs, method: str, cf: Mth.ClosedForm, refine: bool,
         p, R, its, kept, note = _refine(C, o, best, radii[order[0]], max_iterations, tol)
         message = note
         res = K.residuals(C, o, p, R)
-        chi2 = sum(map(operator.mul, res, res))
-        residuals = dict(zip(o.names, map(operator.truediv, res, w)))
+        chi2 = _sumsq(res)
+        names = o.names
+        residuals = {}
+        for k in range(len(res)):
+            residuals[names[k]] = res[k] / w[k]
     else:
         p, R, its, kept = best.p, best.R, 0, False
         chi2 = best.chi2_lin
