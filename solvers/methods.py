@@ -14,7 +14,6 @@ p + R b.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
@@ -42,15 +41,27 @@ ROOT_SLACK = 1e-6
 Inside the slack (noise on a near-tangent case) the root is taken as the double root."""
 
 
-@dataclass
 class ClosedForm:
-    candidates: list[tuple[Vec, Mat]] = field(default_factory=list)
-    used: frozenset[str] = frozenset()
-    condition: float = math.nan
-    status: Status | None = None  # set when no candidate: DEGENERATE or NO_SOLUTION
-    message: str = ""
-    groups: list[list[tuple[Vec, Mat]]] = field(default_factory=list)
-    """three_angles: both rotation roots per B_j point; the caller keeps one per group by its weighted score."""
+    """What a closed form gives: its candidates (p, R), the measurement names it used, its
+    condition figure, and status (DEGENERATE or NO_SOLUTION, with a message) when it has no
+    candidate.  groups (three_angles): both rotation roots per B_j point; the caller keeps one per
+    group by its weighted score.
+
+    A plain class rather than a dataclass: compiled, a dataclass's generated __init__ stays
+    interpreted (one per solve).
+    """
+
+    def __init__(self, candidates: list[tuple[Vec, Mat]] | None = None, used: frozenset[str] = frozenset(), condition: float = math.nan,
+                 status: Status | None = None, message: str = "", groups: list[list[tuple[Vec, Mat]]] | None = None) -> None:  # fmt: skip
+        self.candidates: list[tuple[Vec, Mat]] = [] if candidates is None else candidates
+        self.used = used
+        self.condition = condition
+        self.status = status
+        self.message = message
+        self.groups: list[list[tuple[Vec, Mat]]] = [] if groups is None else groups
+
+    def __repr__(self) -> str:
+        return f"ClosedForm({len(self.candidates)} candidates, condition={self.condition:.3g}, status={self.status}, message={self.message!r})"
 
 
 def used_names(lengths: Sequence[int], both: Sequence[int], t1: Sequence[int] = (), passive: int = 0) -> frozenset[str]:
@@ -113,6 +124,23 @@ def _refused(why: tuple[Reason, str]) -> "ClosedForm":
 # --------------------------------------------------------------------------- four_angles (Prop. 1)
 
 
+class _Other:
+    """Another leg k of an instrumented pair, in the pair's frame: alpha, beta, gamma the
+    coordinates of b_k - m (platform frame, m), d2 = beta^2 + gamma^2, chi = atan2(gamma, beta),
+    and its base joint a_k (base frame, m)."""
+
+    def __init__(self, k: int, al: float, be: float, ga: float, d2: float, chi: float, a: Vec) -> None:
+        self.k = k
+        self.al: float = al
+        self.be: float = be
+        self.ga: float = ga
+        self.d2: float = d2
+        self.chi: float = chi
+        self.ax: float = a[0]
+        self.ay: float = a[1]
+        self.az: float = a[2]
+
+
 class PairConsts:
     """Platform frame of an instrumented pair (i, j) and the other legs' coordinates in it."""
 
@@ -136,8 +164,8 @@ class PairConsts:
             al, be, ga = _dot(q, f), _dot(q, g), _dot(q, h)
             d2 = be * be + ga * ga
             self.others.append((k, al, be, ga, d2, math.atan2(ga, be)))
-        # the same with the base joint a_k appended, for the single solve's loop
-        self.others_a = [t + C.a[t[0]] for t in self.others]
+        # the same as native floats with the base joint a_k, for the single solve's loop
+        self.others_a: list[_Other] = [_Other(t[0], t[1], t[2], t[3], t[4], t[5], C.a[t[0]]) for t in self.others]
         # four_angles' `used` set per root leg k (built once: it is the same set every tick)
         self.used: dict[int, frozenset[str]] = {}
 
@@ -170,18 +198,20 @@ def _roots_about_axis(C: Consts, o: Obs, pc: PairConsts, Bi: Vec, Bj: Vec) -> Cl
     M0 = (Bi[0] + Bj[0]) / 2
     M1 = (Bi[1] + Bj[1]) / 2
     M2 = (Bi[2] + Bj[2]) / 2
-    best = None
+    best = -1  # the best-conditioned other leg (index k), its G, H, chi and ratio
+    bG = bH = bchi = bratio = 0.0
     best_q = -1.0
     worst_ratio = 0.0
     worst_leg = -1
     L = o.L
     sqrt = math.sqrt
-    for k, al, be, ga, d2, chi, ax, ay, az in pc.others_a:
+    for ot in pc.others_a:
+        k, al, d2 = ot.k, ot.al, ot.d2
         if d2 < 1e-12:
             continue  # b_k on the line B_iB_j: no information on phi
-        c0x = M0 + al * e0 - ax
-        c0y = M1 + al * e1 - ay
-        c0z = M2 + al * e2 - az
+        c0x = M0 + al * e0 - ot.ax
+        c0y = M1 + al * e1 - ot.ay
+        c0z = M2 + al * e2 - ot.az
         G = c0x * g0 + c0y * g1 + c0z * g2
         H = c0x * h0 + c0y * h1 + c0z * h2
         A = 2.0 * sqrt((G * G + H * H) * d2)
@@ -197,13 +227,13 @@ def _roots_about_axis(C: Consts, o: Obs, pc: PairConsts, Bi: Vec, Bj: Vec) -> Cl
         quality = (1.0 - ratio * ratio) * A * A / (rho * rho)
         if quality > best_q:
             best_q = quality
-            best = (k, G, H, chi, ratio)
-    if best is None:
+            best, bG, bH, bchi, bratio = k, G, H, ot.chi, ratio
+    if best < 0:
         if worst_ratio > 1.0 + ROOT_SLACK:
             return ClosedForm(status=Status.NO_SOLUTION, message=f"no rotation about B_iB_j fits: leg {worst_leg + 1} length cannot be reached (|c|/sqrt(a^2+b^2) = {worst_ratio:.6g})")
         return ClosedForm(status=Status.DEGENERATE, message="every other leg is tangent (double root): the rotation about B_iB_j is ill-conditioned")
-    k, G, H, chi, ratio = best
-    base = math.atan2(H, G) - chi
+    k, ratio = best, bratio
+    base = math.atan2(bH, bG) - bchi
     s = math.sqrt(max(0.0, 1.0 - ratio * ratio))
     cond = 1.0 / s if s > 0 else math.inf
     if cond > ROOT_COND_LIMIT:
