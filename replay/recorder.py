@@ -62,6 +62,15 @@ _KIND_TOPIC = (fmt.TOPIC_RX, fmt.TOPIC_TX, fmt.TOPIC_SAMPLE_SET, fmt.TOPIC_SOLUT
 _RXB, _TXB = 5, 6
 """Queue kinds of a packed record (one tick's frames, :class:`hexapose.replay.format.FramePacker` rows);
 counted as _RX / _TX (their kind - 5)."""
+SINGLE_RUN = 512
+"""Most single frames (frame_in / frame_out calls in a row) the writer packs into one record."""
+
+
+def _single_ns(item: tuple[Any, ...]) -> int:
+    """The time (ns) a queued single frame (kind, msg, t_ns) is packed with (FramePacker.add_message's rule)."""
+    t = item[2]
+    return t if t is not None else int(item[1].timestamp * 1e9 + 0.5)
+
 ENCODINGS = ("compact", "json")
 
 _NAME_RE = re.compile(r"^(?P<prefix>.+)-(?P<stamp>\d{8}-\d{6})(?:-(?P<n>\d+))?\.mcap$")
@@ -292,7 +301,7 @@ class Recorder:
         self.version = hexapose_version()
         self._record_size = fmt.frame_record_size(64 if fd else 8)
         self.width = fmt.ROW_WIDTH  # packed rows in memory; a block stores 8 data bytes per frame unless one has more
-        self._packer = fmt.FramePacker(self.width)  # frame_in/frame_out of single frames (caller side)
+        self._packer = fmt.FramePacker(self.width)  # frame_in/frame_out's single frames, packed on the writer's side
         # compact blocks being filled (writer side): packed rows per topic, tick rows, newest valid pose
         self._blk_rows: list[list[bytes]] = [[], []]
         self._blk_t0 = [0, 0, 0]
@@ -367,23 +376,16 @@ class Recorder:
         Never blocks; the message must not be mutated afterwards.  A loop records
         a tick's frames with one :meth:`frames_in` call instead."""
         if self._accepting and len(self._q) < self.queue_size:
-            if self._compact:
-                self._packer.add_message(msg, t_ns)
-                self._q.append((_RXB, self._packer.take()))
-            else:
-                self._q.append((_RX, msg, t_ns))
+            if t_ns is None and not msg.timestamp:
+                t_ns = time.time_ns()  # no receive time: the call's
+            self._q.append((_RX, msg, t_ns))  # packed by the writer (compact encoding): the caller pays an append
         else:
             self._drop(_RX)
 
     def frame_out(self, msg: Any, t_ns: int | None = None) -> None:
         """Record one sent ``can.Message``; `t_ns` = send time (wall-clock ns, default now)."""
         if self._accepting and len(self._q) < self.queue_size:
-            t = time.time_ns() if t_ns is None else t_ns
-            if self._compact:
-                self._packer.add_message(msg, t)
-                self._q.append((_TXB, self._packer.take()))
-            else:
-                self._q.append((_TX, msg, t))
+            self._q.append((_TX, msg, time.time_ns() if t_ns is None else t_ns))
         else:
             self._drop(_TX)
 
@@ -665,9 +667,17 @@ class Recorder:
                 w.add_message(self._ch[fmt.TOPIC_DIAGNOSTICS], t, fmt.dumps(drec), t)
                 by[4] += 1
                 n += 1
-            else:  # a single can.Message queued before the encoding was known: pack it
-                self._packer.add_message(item[1], item[2])
-                q.appendleft((kind + _RXB, self._packer.take()))
+            else:  # single can.Messages (frame_in / frame_out): a run of one kind packed into one record
+                # (at most SINGLE_RUN frames, all within BLOCK_NS of the first: a block's time span holds)
+                packer = self._packer
+                packer.add_message(item[1], item[2])
+                t_first = _single_ns(item)
+                left = SINGLE_RUN - 1
+                while left and q and q[0][0] == kind and _single_ns(q[0]) - t_first < span:
+                    nxt = pop()
+                    packer.add_message(nxt[1], nxt[2])
+                    left -= 1
+                q.appendleft((kind + _RXB, packer.take()))
                 continue
             if n >= 32:
                 self._written += n

@@ -285,7 +285,7 @@ def singular(condition: Any, lim: float) -> Any:
 
 
 class Consts:
-    """Per-geometry constants of the pure-Python solvers (read-only after build)."""
+    """Per-geometry constants of the single solve (read-only after build)."""
 
     def __init__(self, g: Geometry):
         self.geometry_ref = weakref.ref(g)
@@ -307,8 +307,7 @@ class Consts:
         self.wE = 1.0 / s.encoder_sigma
         # characteristic length of the platform (m): converts rotation to displacement
         self.ell = max(1e-3, sum(math.sqrt(x * x + y * y + z * z) for x, y, z in self.b) / 6.0)
-        # The same joints and axes as flat tuples, unpacked in one step by the hot loops.
-        # every length sensor's joints, axes and weight, in Obs order (actuated legs, then passive)
+        # every length sensor's joints, axes and weight as native floats, in Obs order (actuated legs, then passive)
         zero: Vec = (0.0, 0.0, 0.0)
         self.lenj: list[Joint] = [Joint(a, b, u, v, w, self.wL) for a, b, u, v, w in zip(self.a, self.b, self.u, self.v, self.w)]
         self.lenj += [Joint(a, b, zero, zero, zero, self.wP) for a, b in zip(self.ap, self.bp)]
@@ -322,11 +321,11 @@ _CACHE: "weakref.WeakKeyDictionary[Geometry, Consts]" = weakref.WeakKeyDictionar
 
 class _Last:
     """The geometry of the last :func:`consts` call and its constants (one machine per daemon: a
-    weak reference compared by identity is cheaper than the weak dictionary's lookup)."""
+    weak reference compared by identity is cheaper than the weak dictionary's lookup).  One
+    attribute holding both, replaced whole, so that a thread never sees one without the other."""
 
     def __init__(self) -> None:
-        self.ref: Any = None
-        self.c: Consts | None = None
+        self.pair: tuple[Any, Consts] | None = None
 
 
 _LAST = _Last()
@@ -334,18 +333,15 @@ _LAST = _Last()
 
 def consts(g: Geometry) -> Consts:
     """The cached :class:`Consts` of geometry `g` (built on first use)."""
-    last = _LAST
-    ref = last.ref
-    if ref is not None and ref() is g:
-        c0 = last.c
-        assert c0 is not None
-        return c0
+    last = _LAST.pair
+    if last is not None and last[0]() is g:
+        return last[1]
     try:
         c = _CACHE[g]
     except KeyError:
         c = Consts(g)
         _CACHE[g] = c
-    last.ref, last.c = c.geometry_ref, c
+    _LAST.pair = (c.geometry_ref, c)
     return c
 
 
@@ -685,18 +681,13 @@ def leverages(Lm: list[list[float]], rows: Sequence[Sequence[float]]) -> list[fl
     return out
 
 
-def gate_plan(C: Consts, items: Sequence[tuple[int, int, int]]) -> list[tuple[int, int, int]]:
-    """Measurements to gate, as :func:`gate_residuals` reads them: (column in Obs order, kind, index)
-    with kind 0 = actuated length of leg index, 1 = passive length, 2 = t1 of leg index, 3 = t2 of
-    leg index."""
-    return [(col, kind, i) for col, kind, i in items]
-
-
 def gate_residuals(C: Consts, o: Obs, p: Vec, R: Mat, plan: list[tuple[int, int, int]], lim_l: float, lim_e: float) -> tuple[list[float], float] | None:
     """The selected measurements' misfit at (p, R) against per-kind limits (the candidate gate).
 
-    plan: from :func:`gate_plan`.  lim_l (m) applies to lengths (kinds 0
-    and 1), lim_e (rad) to encoders.  Returns None when every residual is
+    plan: (column in Obs order, kind, index) per measurement to gate, kind 0 =
+    actuated length of leg index, 1 = passive length, 2 = t1 of leg index, 3 =
+    t2 of leg index.  lim_l (m) applies to lengths (kinds 0 and 1), lim_e (rad)
+    to encoders.  Returns None when every residual is
     within its limit, else (the weighted residuals of the items in a vector
     of all o.n measurements, zeros elsewhere; the sum of their squares).
     Residuals are measured minus predicted, as in :func:`residuals`.

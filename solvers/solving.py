@@ -237,7 +237,7 @@ def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, tu: SolverTuning, ensure_o
             items.append((k, _GATE_KIND[kind], leg - 7 if kind == "passive" else leg - 1))
         if len(C.extra) > 4096:
             C.extra.clear()
-        items = C.extra[key] = K.gate_plan(C, items)
+        C.extra[key] = items
     lim_l, lim_e = K.gate_limits(tu.gate, tu.gate_kappa, tu.gate_length_sigmas, cf.condition, max(o.L), 1.0 / C.wL, 1.0 / C.wE)
     raws: list[_Cand | None] = []
     for p, R in cf.candidates:
@@ -261,7 +261,7 @@ def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, tu: SolverTuning, ensure_o
 
 
 _GATE_KIND = {"length": 0, "passive": 1, "t1": 2, "t2": 3}
-"""Sensor kind -> the kind code of kernel.gate_plan."""
+"""Sensor kind -> the kind code of kernel.gate_residuals' plan."""
 
 
 def _radius2(C: K.Consts, a: tuple[K.Vec, K.Mat], b: tuple[K.Vec, K.Mat], max_move: float) -> float:

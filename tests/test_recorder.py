@@ -166,6 +166,32 @@ def test_compact_round_trip_independent_reader(tmp_path: Path, seeking: bool) ->
     assert fmt.TOPIC_SAMPLE_SET not in topics and topics.count(fmt.TOPIC_DIAGNOSTICS) == 1
 
 
+def test_single_frames_are_packed_by_the_writer_within_a_block_span(tmp_path: Path) -> None:
+    """frame_in's single frames (queued as they come, packed on the writer's side): every frame in
+    order with its time, no block spanning more than BLOCK_NS, and a frame without a receive time
+    stamped with the time of the call."""
+    rec = Recorder(tmp_path, fsync=False).start()
+    t0 = 1_700_000_000.0
+    frames = [can.Message(timestamp=t0 + 1e-3 * i, arbitration_id=0x100 + i % 7, data=bytes([i & 0xFF] * 8)) for i in range(3000)]
+    for m in frames:
+        rec.frame_in(m)
+    before = time.time_ns()
+    rec.frame_in(can.Message(timestamp=0.0, arbitration_id=0x7FF, data=b"\x01"))
+    after = time.time_ns()
+    rec.close()
+    [path] = log_files(tmp_path)
+    rows, spans = [], []
+    for topic, _, data in _read_all(path, True):
+        if topic == fmt.TOPIC_RX:
+            b = fmt.decode_frames_block(data)
+            t = b["t_ns"].tolist()
+            spans.append(max(t) - min(t))
+            rows += list(zip(t, b["id"].tolist()))
+    assert rows[:-1] == [(round(m.timestamp * 1e9), m.arbitration_id) for m in frames]
+    assert rows[-1][1] == 0x7FF and before <= rows[-1][0] <= after
+    assert len(spans) >= 3000 * 1e6 // fmt.BLOCK_NS and max(spans) < fmt.BLOCK_NS
+
+
 def test_frame_transform_matches_foxglove_shape(tmp_path: Path) -> None:
     _record(tmp_path)
     [path] = log_files(tmp_path)
