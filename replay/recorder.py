@@ -67,9 +67,13 @@ SINGLE_RUN = 512
 
 
 def _single_ns(item: tuple[Any, ...]) -> int:
-    """The time (ns) a queued single frame (kind, msg, t_ns) is packed with (FramePacker.add_message's rule)."""
+    """The time (ns) a queued single frame (kind, msg, t_ns) is packed with (FramePacker.add_message's
+    rule: a frame with neither gets the writer's time, as the JSON encoding always did)."""
     t = item[2]
-    return t if t is not None else int(item[1].timestamp * 1e9 + 0.5)
+    if t is not None:
+        return t
+    ts = item[1].timestamp
+    return int(ts * 1e9 + 0.5) if ts else time.time_ns()
 
 ENCODINGS = ("compact", "json")
 
@@ -376,8 +380,6 @@ class Recorder:
         Never blocks; the message must not be mutated afterwards.  A loop records
         a tick's frames with one :meth:`frames_in` call instead."""
         if self._accepting and len(self._q) < self.queue_size:
-            if t_ns is None and not msg.timestamp:
-                t_ns = time.time_ns()  # no receive time: the call's
             self._q.append((_RX, msg, t_ns))  # packed by the writer (compact encoding): the caller pays an append
         else:
             self._drop(_RX)

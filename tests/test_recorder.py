@@ -169,7 +169,7 @@ def test_compact_round_trip_independent_reader(tmp_path: Path, seeking: bool) ->
 def test_single_frames_are_packed_by_the_writer_within_a_block_span(tmp_path: Path) -> None:
     """frame_in's single frames (queued as they come, packed on the writer's side): every frame in
     order with its time, no block spanning more than BLOCK_NS, and a frame without a receive time
-    stamped with the time of the call."""
+    stamped when it is written (after the call, before the file is closed)."""
     rec = Recorder(tmp_path, fsync=False).start()
     t0 = 1_700_000_000.0
     frames = [can.Message(timestamp=t0 + 1e-3 * i, arbitration_id=0x100 + i % 7, data=bytes([i & 0xFF] * 8)) for i in range(3000)]
@@ -177,8 +177,8 @@ def test_single_frames_are_packed_by_the_writer_within_a_block_span(tmp_path: Pa
         rec.frame_in(m)
     before = time.time_ns()
     rec.frame_in(can.Message(timestamp=0.0, arbitration_id=0x7FF, data=b"\x01"))
-    after = time.time_ns()
     rec.close()
+    after = time.time_ns()
     [path] = log_files(tmp_path)
     rows, spans = [], []
     for topic, _, data in _read_all(path, True):
