@@ -32,8 +32,8 @@ class Pose:
         object.__setattr__(self, "_R", quat_to_matrix(q))
 
     @classmethod
-    def _deferred(cls, build: Callable[[], dict[str, Array]], **known: Array) -> "Pose":
-        """A pose with the arrays in `known` set and the others made by ``build()`` on first use.
+    def _deferred(cls, build: Callable[[], dict[str, Array]], known: dict[str, Array] | None = None) -> "Pose":
+        """A pose with the arrays in `known` (by name) set and the others made by ``build()`` on first use.
 
         build returns the missing ones of position, quaternion and ``_R``
         (the rotation matrix) by name.  For the solver: runner-up candidates
@@ -43,7 +43,8 @@ class Pose:
         """
         pose = object.__new__(cls)
         d = pose.__dict__
-        d.update(known)
+        if known:
+            d.update(known)
         d["_build"] = build
         return pose
 

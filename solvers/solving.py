@@ -92,7 +92,7 @@ def make_pose(p: Sequence[float], R: Sequence[float]) -> Pose:
     position and quaternion are set at once (every consumer reads them); the
     rotation matrix is built on first use of ``pose.rotation``.
     """
-    return Pose._deferred(functools.partial(_rotation_array, R), position=np.array(p, dtype=float), quaternion=np.array(K.mat_to_quat(R)))
+    return Pose._deferred(functools.partial(_rotation_array, R), {"position": np.array(p, dtype=float), "quaternion": np.array(K.mat_to_quat(R))})
 
 
 def _eager_pose(p: Sequence[float], R: Sequence[float]) -> Pose:
@@ -464,9 +464,10 @@ def solve(
     rkey = ("resolve", o.key, method, None if legs is None else tuple(legs))
     cached = C.extra.get(rkey)
     if cached is None:
-        cached = _resolve(geometry, C, o, method, legs)  # depends on the sensor pattern only
-        C.extra[rkey] = cached
-    method, legs0, why = cached
+        res = _resolve(geometry, C, o, method, legs)  # depends on the sensor pattern only
+        spec = METHOD_SPECS[res[0]]
+        cached = C.extra[rkey] = (*res, spec.closed_form("single") if spec.single is not None else None)
+    method, legs0, why, closed_form = cached
     if why:
         return Solution(None, Status.NO_SOLUTION, method, message=why)
     # Ranges first: a reading outside its configured range is named as such (even near |t2| = 90 deg)
@@ -482,7 +483,8 @@ def solve(
                 return Solution(None, Status.DEGENERATE, method, condition=math.inf, message=reason[1])
     if method == "lengths_only":
         return newton(geometry, measurement, prior, tuning=tu, _C=C, _o=o)
-    cf = METHOD_SPECS[method].closed_form("single")(C, o, legs0 or ())
+    assert closed_form is not None  # every method but lengths_only has one
+    cf = closed_form(C, o, legs0 or ())
     if cf.status is not None:
         return Solution(None, cf.status, method, condition=cf.condition, message=cf.message)
     return select(C, o, method, cf, refine, tu.max_iterations if max_iterations is None else max_iterations, tu.tol if tol is None else tol, tu)
