@@ -510,6 +510,7 @@ def linearise_into(C: Consts, o: Obs, p: Vec, R: Mat, sink: Sink | None) -> list
         e = enc[i]
         assert e is not None
         jt = joints[i]
+        # the leg's vector once more (15 flops): keeping the length loop's would box 7 floats per leg
         dx, dy, dz, qx, qy, qz, rho = leg_vector(jt, p, R)
         X, Y, s = ujoint_xy(jt, dx, dy, dz)
         hh = max(X * X + Y * Y, 1e-300)
@@ -574,21 +575,6 @@ class NormalEq(Sink):
         self.n44 += j4 * j4; self.n45 += j4 * j5
         self.n55 += j5 * j5
         self.g0 += j0 * r; self.g1 += j1 * r; self.g2 += j2 * r; self.g3 += j3 * r; self.g4 += j4 * r; self.g5 += j5 * r  # fmt: skip
-
-    def gradient(self) -> list[float]:
-        """g = J^T r."""
-        return [self.g0, self.g1, self.g2, self.g3, self.g4, self.g5]
-
-    def matrix(self) -> list[list[float]]:
-        """N = J^T J, full 6x6."""
-        return [
-            [self.n00, self.n01, self.n02, self.n03, self.n04, self.n05],
-            [self.n01, self.n11, self.n12, self.n13, self.n14, self.n15],
-            [self.n02, self.n12, self.n22, self.n23, self.n24, self.n25],
-            [self.n03, self.n13, self.n23, self.n33, self.n34, self.n35],
-            [self.n04, self.n14, self.n24, self.n34, self.n44, self.n45],
-            [self.n05, self.n15, self.n25, self.n35, self.n45, self.n55],
-        ]
 
     def solve(self, factor: bool = False) -> tuple[list[float] | None, list[list[float]] | None]:
         """x = N^-1 g and (factor=True) the Cholesky factor of N; (None, None) when singular.

@@ -127,13 +127,11 @@ def _refused(why: tuple[Reason, str]) -> "ClosedForm":
 class _Other:
     """Another leg k of an instrumented pair, in the pair's frame: alpha, beta, gamma the
     coordinates of b_k - m (platform frame, m), d2 = beta^2 + gamma^2, chi = atan2(gamma, beta),
-    and its base joint a_k (base frame, m)."""
+    and its base joint a_k (base frame, m); what the single solve's loop reads of them."""
 
-    def __init__(self, k: int, al: float, be: float, ga: float, d2: float, chi: float, a: Vec) -> None:
+    def __init__(self, k: int, al: float, d2: float, chi: float, a: Vec) -> None:
         self.k = k
         self.al: float = al
-        self.be: float = be
-        self.ga: float = ga
         self.d2: float = d2
         self.chi: float = chi
         self.ax: float = a[0]
@@ -165,7 +163,7 @@ class PairConsts:
             d2 = be * be + ga * ga
             self.others.append((k, al, be, ga, d2, math.atan2(ga, be)))
         # the same as native floats with the base joint a_k, for the single solve's loop
-        self.others_a: list[_Other] = [_Other(t[0], t[1], t[2], t[3], t[4], t[5], C.a[t[0]]) for t in self.others]
+        self.others_a: list[_Other] = [_Other(t[0], t[1], t[4], t[5], C.a[t[0]]) for t in self.others]
         # four_angles' `used` set per root leg k (built once: it is the same set every tick)
         self.used: dict[int, frozenset[str]] = {}
 

@@ -238,7 +238,7 @@ def _gated(C: K.Consts, o: K.Obs, cf: Mth.ClosedForm, tu: SolverTuning, ensure_o
         if len(C.extra) > 4096:
             C.extra.clear()
         C.extra[key] = items
-    lim_l, lim_e = K.gate_limits(tu.gate, tu.gate_kappa, tu.gate_length_sigmas, cf.condition, max(o.L), 1.0 / C.wL, 1.0 / C.wE)
+    lim_l, lim_e = tu.gate_limits(cf.condition, max(o.L), 1.0 / C.wL, 1.0 / C.wE)
     raws: list[_Cand | None] = []
     for p, R in cf.candidates:
         far = K.gate_residuals(C, o, p, R, items, lim_l, lim_e)
