@@ -452,6 +452,15 @@ def message_flags(msg: Any) -> int:
     )
 
 
+def frame_ns(msg: Any, t_ns: int | None = None) -> int:
+    """The time (ns) a frame is recorded with: `t_ns` when given, else the message's
+    ``timestamp`` (s), else (no timestamp either) now."""
+    if t_ns is not None:
+        return t_ns
+    ts = msg.timestamp
+    return int(ts * 1e9 + 0.5) if ts else time.time_ns()
+
+
 class FramePacker:
     """Packs frames into one record (fixed-size rows) for the recorder's
     ``frames_in`` / ``frames_out``: the daemon adds each frame of a tick, then
@@ -472,15 +481,12 @@ class FramePacker:
         self._rows.append(self._fmt(t_ns, arbitration_id, flags, dlc, data))
 
     def add_message(self, msg: Any, t_ns: int | None = None) -> None:
-        """A ``can.Message``; its time is `t_ns` (ns) when given, else its ``timestamp`` (s)."""
-        if t_ns is None:
-            ts = msg.timestamp
-            t_ns = int(ts * 1e9 + 0.5) if ts else time.time_ns()
-        self._rows.append(self._fmt(t_ns, msg.arbitration_id, message_flags(msg), msg.dlc, bytes(msg.data)))
+        """A ``can.Message``; its time is :func:`frame_ns` of it and `t_ns`."""
+        self._rows.append(self._fmt(frame_ns(msg, t_ns), msg.arbitration_id, message_flags(msg), msg.dlc, bytes(msg.data)))
 
     def add_messages(self, msgs: Iterable[Any], t_ns: int | None = None) -> None:
         """Several frames as :meth:`add_message` would add them one by one (the loop's frames of
-        one read or one send: one call, the flag bits inlined)."""
+        one read or one send: one call, the flag bits and :func:`frame_ns` inlined)."""
         pack = self._fmt
         append = self._rows.append
         for msg in msgs:

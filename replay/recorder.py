@@ -66,15 +66,6 @@ SINGLE_RUN = 512
 """Most single frames (frame_in / frame_out calls in a row) the writer packs into one record."""
 
 
-def _single_ns(item: tuple[Any, ...]) -> int:
-    """The time (ns) a queued single frame (kind, msg, t_ns) is packed with (FramePacker.add_message's
-    rule: a frame with neither gets the writer's time, as the JSON encoding always did)."""
-    t = item[2]
-    if t is not None:
-        return t
-    ts = item[1].timestamp
-    return int(ts * 1e9 + 0.5) if ts else time.time_ns()
-
 ENCODINGS = ("compact", "json")
 
 _NAME_RE = re.compile(r"^(?P<prefix>.+)-(?P<stamp>\d{8}-\d{6})(?:-(?P<n>\d+))?\.mcap$")
@@ -672,12 +663,14 @@ class Recorder:
             else:  # single can.Messages (frame_in / frame_out): a run of one kind packed into one record
                 # (at most SINGLE_RUN frames, all within BLOCK_NS of the first: a block's time span holds)
                 packer = self._packer
-                packer.add_message(item[1], item[2])
-                t_first = _single_ns(item)
+                t_first = fmt.frame_ns(item[1], item[2])
+                packer.add_message(item[1], t_first)
                 left = SINGLE_RUN - 1
-                while left and q and q[0][0] == kind and _single_ns(q[0]) - t_first < span:
-                    nxt = pop()
-                    packer.add_message(nxt[1], nxt[2])
+                while left and q and q[0][0] == kind:
+                    t = fmt.frame_ns(q[0][1], q[0][2])
+                    if t - t_first >= span:
+                        break
+                    packer.add_message(pop()[1], t)
                     left -= 1
                 q.appendleft((kind + _RXB, packer.take()))
                 continue
@@ -744,10 +737,7 @@ class Recorder:
                 continue
             if kind == _RX:
                 msg = item[1]
-                t = item[2]
-                if t is None:
-                    ts = msg.timestamp
-                    t = int(ts * 1e9 + 0.5) if ts else time.time_ns()
+                t = fmt.frame_ns(msg, item[2])
                 add(rx, t, enc(msg, t, rs), t)
             elif kind == _TX:
                 msg = item[1]
