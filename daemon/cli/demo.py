@@ -58,13 +58,13 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
 class PoseChecker(threading.Thread):
     """Consumer side: decode the daemon's pose frames from the bus and compare with the truth.
 
-    truth: sample counter -> the last few (wall time generated, position, quaternion) of that
-    counter, filled by the simulator thread.  A pose is compared with the newest sample of its
-    counter generated before the pose frame was sent (its bus timestamp), so a consumer that
-    lags behind the bus by more than one counter period still compares the right instants.
+    truth: the simulated poses by sample counter (:class:`Truth`), filled by the simulator
+    thread.  A pose is compared with the newest sample of its counter generated before the
+    pose frame was sent (its bus timestamp), so a consumer that lags behind the bus by more
+    than one counter period still compares the right instants.
     """
 
-    def __init__(self, bus: can.BusABC | None, codec: Any, truth: dict[int, Any]):
+    def __init__(self, bus: can.BusABC | None, codec: Any, truth: "Truth"):
         super().__init__(daemon=True, name="hexapose-demo-consumer")
         from hexapose.dbc.codec import PoseAssembler
 
@@ -101,7 +101,7 @@ class PoseChecker(threading.Thread):
                     self.worst[r.worst] = self.worst.get(r.worst, 0) + 1
                 continue
             self.valid += 1
-            t = _truth_at(self.truth.get(r.input_sample), msg.timestamp)
+            t = self.truth.at(r.input_sample, msg.timestamp)
             if t is None:
                 self.unmatched += 1
                 continue
@@ -114,15 +114,44 @@ class PoseChecker(threading.Thread):
 
 TRUTH_DEPTH = 4
 """Samples of one counter value the demo keeps (the consumer may lag by that many counter periods)."""
+TRUTH_KEEP = 4096
+"""Newest samples the demo keeps the truth of (4 s at 1 kHz; the consumer lags by milliseconds)."""
 
 
-def _truth_at(history: Any, sent: float) -> tuple[Any, Any] | None:
-    """(position, quaternion) of the newest entry of `history` generated at or before `sent`."""
-    best = None
-    for gen, p, q in history or ():
-        if gen <= sent and (best is None or gen > best[0]):
-            best = (gen, p, q)
-    return None if best is None else (best[1], best[2])
+class Truth:
+    """The simulated poses by the sample counter's low `bits` (what a pose frame's InputSample
+    carries: 8 bits classic, 16 FD): each key's last :data:`TRUTH_DEPTH` (wall time generated,
+    position, quaternion).
+
+    Only the newest `keep` samples are kept: with 16 bits the table would otherwise grow to
+    65536 entries, each a container the garbage collector walks on the daemon's loop thread
+    (at 1 kHz its generation-1 passes, inside ticks, took over 1 ms with them)."""
+
+    def __init__(self, bits: int, keep: int = TRUTH_KEEP):
+        self.mask = (1 << bits) - 1
+        self._drop_lag = keep if self.mask + 1 > keep else None  # else the keys wrap first
+        self._by_key: dict[int, collections.deque[tuple[float, tuple[float, ...], tuple[float, ...]]]] = {}
+
+    def __len__(self) -> int:
+        return len(self._by_key)
+
+    def remember(self, counter: int, generated: float, position: Any, quaternion: Any) -> None:
+        """Sample `counter`, generated at wall time `generated` (s): position (m), quaternion (w, x, y, z)."""
+        key = counter & self.mask
+        h = self._by_key.get(key)
+        if h is None:
+            h = self._by_key[key] = collections.deque(maxlen=TRUTH_DEPTH)
+        h.append((generated, tuple(float(v) for v in position), tuple(float(v) for v in quaternion)))
+        if self._drop_lag is not None:
+            self._by_key.pop((counter - self._drop_lag) & self.mask, None)
+
+    def at(self, key: int, sent: float) -> tuple[Any, Any] | None:
+        """(position, quaternion) of the newest sample of `key` generated at or before `sent`."""
+        best = None
+        for gen, p, q in self._by_key.get(key) or ():
+            if gen <= sent and (best is None or gen > best[0]):
+                best = (gen, p, q)
+        return None if best is None else (best[1], best[2])
 
 
 def _quat_angle(a: Any, b: Any) -> float:
@@ -242,7 +271,6 @@ def run_demo(
     sim_bus = open_bus(interface=interface, channel=channel, fd=fd)
     send_only(sim_bus)
     consumer_bus = open_bus(interface=interface, channel=channel, fd=fd, can_filters=None) if consumer else None
-    truth: dict[int, collections.deque[tuple[float, tuple[float, ...], tuple[float, ...]]]] = {}
     sim = Simulator(
         g,
         Codec.from_dbc(config.bus.dbc, fd=fd),
@@ -254,17 +282,15 @@ def run_demo(
     generate = sim.generate_sample
     out_codec = Codec.from_dbc(config.bus.dbc, fd=fd)
     # the checker looks the truth up by the pose's InputSample: key it by the same bits (8 classic, 16 FD)
-    sample_mask = (1 << out_codec.status_message.field("InputSample").length) - 1
+    truth = Truth(out_codec.status_message.field("InputSample").length)
 
     def generate_and_remember(k: int) -> Any:
         s = generate(k)
-        h = truth.get(s.counter & sample_mask)
-        if h is None:
-            h = truth[s.counter & sample_mask] = collections.deque(maxlen=TRUTH_DEPTH)
-        h.append((time.time(), tuple(float(v) for v in s.position), tuple(float(v) for v in s.quaternion)))
+        truth.remember(s.counter, time.time(), s.position, s.quaternion)
         return s
 
-    sim.generate_sample = generate_and_remember  # type: ignore[method-assign]
+    if consumer:  # only the consumer reads the truth
+        sim.generate_sample = generate_and_remember  # type: ignore[method-assign]
     checker = PoseChecker(consumer_bus, out_codec, truth)
     latencies: list[float] = []
 
