@@ -64,6 +64,7 @@ from .config import DaemonConfig
 from .live import LivePublisher
 from .loop import MAX_RX_AGE, DaemonState, TickOutput, expire, step
 from .notify import Notifier
+from .garbage import GcPolicy
 from .schedule import DATA_CUTOFF, EARLY, MIN_GAP, PHASE_GAIN, PHASE_TARGET, RELOCK_SLOTS, Schedule, SlotPlan
 
 log = logging.getLogger("hexapose.daemon")
@@ -225,6 +226,9 @@ class Daemon:
         self.last_gap = math.nan  # s, receive time between the two solved sets of the last gap
         self.max_gap = 0.0  # s, the longest such gap since start
         self.drain_cut = 0  # read passes stopped by DRAIN_BUDGET_S with frames still queued
+        self.gc_passes = [0, 0, 0]  # collections the loop ran, by generation (hexapose.daemon.garbage)
+        self.gc_forced = 0  # of them, run without the slack (FORCE_FACTOR x the threshold pending)
+        self._gc_policy: GcPolicy | None = None  # set while the loop runs with automatic collection off
         self.last_backlog = 0.0  # s, age of the oldest frame of the last read batch
         self.max_backlog = 0.0  # s, the largest such age since start
         self._rx_rec_cpu = self._encode_cpu = 0.0  # profile accumulators (s)
@@ -707,6 +711,9 @@ class Daemon:
                 self.request_stop("duration")
             self._loop()
         finally:
+            if self._gc_policy is not None:  # the loop turned automatic collection off
+                self._gc_policy = None
+                gc.enable()
             self._shutdown()
             sys.setswitchinterval(old_switch)
             restore_scheduling()
@@ -774,6 +781,11 @@ class Daemon:
         # loop only scans what the loop itself keeps (a 10-20 ms pause otherwise).
         gc.collect()
         gc.freeze()
+        # and automatic collection off: the loop collects after a tick, in its slack (garbage.py)
+        gcp = self._gc_policy = GcPolicy(gc.get_threshold(), T) if gc.isenabled() else None
+        gc_t0 = gcp.thresholds[0] if gcp is not None else 0
+        if gcp is not None:
+            gc.disable()
         self._running = True
         cpu0, wall0 = tt(), time.perf_counter()
         sched.start(mono())
@@ -866,6 +878,14 @@ class Daemon:
                 # whose stale check already ran is not a miss, but not proof of timeliness either)
                 self.notifier.watchdog(end)
             self._periodic(end, v.slot_end - end)  # once a second, sliced over ticks that left slack
+            if gcp is not None:
+                counts = gc.get_count()
+                if counts[0] > gc_t0:  # else nothing is due: no clock read
+                    due = gcp.due(counts, v.slot_end - mono())
+                    if due is not None:
+                        gc.collect(due[0])
+                        self.gc_passes[due[0]] += 1
+                        self.gc_forced += due[1]
             if prof is not None:
                 c_last = tt()
                 p = prof.parts
@@ -1076,6 +1096,7 @@ class Daemon:
             "phase_acquisitions": self.phase_acquisitions,
             "watchdog": {"interval_s": self.notifier.watchdog_interval, "sent": self.notifier.sent, "failures": self.notifier.failures},
             "receive_path": self._io.kind if self._io is not None else None,
+            "gc": {"in_slack": self._gc_policy is not None, "passes": list(self.gc_passes), "forced": self.gc_forced},
             **({"tick_cpu_split_us": self.profile.per_tick_us()} if self.profile is not None else {}),
             **({key: w.summary(scale) for key, w, scale in self._windows()} if windows else {}),
         }
