@@ -116,3 +116,15 @@ def test_calibrate_bench_peak_rss_is_the_childs_own_not_its_parents() -> None:
     child = float(r.stdout.strip())
     del big
     assert 1 < child < 200, child  # an interpreter with numpy imported: tens of MB
+
+
+def test_work_floor_misses_every_slot_when_the_work_does_not_fit() -> None:
+    """bench daemon's work floor burns thread CPU per period: more than the slot holds is a
+    miss every time (on any machine, however loaded: the burn is CPU time, not wall time)."""
+    from hexapose.daemon.bench.daemon import work_floor
+
+    rate = 200.0
+    r = work_floor(rate, 0.1, 1.2 / rate, 0.1)
+    assert r == {"n": 20, "missed": 20}
+    r = work_floor(rate, 0.1, 0.0, 0.1)
+    assert r["n"] == 20 and 0 <= r["missed"] < 20

@@ -18,7 +18,10 @@ sched_priority``, as the real-time drop-in; needs root or CAP_SYS_NICE, skipped
 otherwise; its figures are named "... SCHED_FIFO 50 ...").  Before each rate, the
 scheduler floor: how often a do-nothing loop at that rate wakes later than the slack a
 tick has (the daemon cannot do better than that); the misses are reported by cause
-(``hexapose.daemon.schedule``) next to it, with their ratio to the floor.  Next to it the
+(``hexapose.daemon.schedule``) next to it, with their ratio to the floor.  After the run,
+the work floor: the slots a loop misses that only burns the daemon's measured CPU per tick
+(:func:`work_floor`; on this kind of machine a busy thread is preempted more often than a
+sleeping one), with the misses' ratio to it.  Next to it the
 solve floor: the tick's solve back to back and after sleeping one period (:func:`solve_floor`).
 
 The normal-scheduling run is profiled (``Daemon(profile=True)``): the loop thread's CPU
@@ -122,6 +125,35 @@ def scheduler_floor(rate: float, duration: float, slack: float) -> dict[str, Any
     return {"n": n, "over": over, "p99_ms": late[int(0.99 * (n - 1))] * 1e3, "max_ms": late[-1] * 1e3}
 
 
+def work_floor(rate: float, duration: float, work: float, phase: float) -> dict[str, Any]:
+    """A loop at `rate` Hz that does nothing but burn `work` seconds of its thread's CPU each
+    period (a busy loop on ``time.thread_time``), starting `phase` T into each slot as the
+    daemon's ticks do: how many of its slots end late.
+
+    On a virtual machine a thread that uses its core is preempted and woken late more often
+    than one that only sleeps, so this is the floor for a loop with the daemon's CPU per tick
+    (the do-nothing loop of :func:`scheduler_floor` is the floor for a loop with none)."""
+    import time
+
+    T = 1.0 / rate
+    mono, tt = time.monotonic, time.thread_time
+    t0 = mono()
+    n = int(duration * rate)
+    missed = 0
+    for k in range(1, n + 1):
+        slot = t0 + k * T
+        due = slot + phase * T
+        now = mono()
+        if due > now:
+            time.sleep(due - now)
+        c = tt()
+        while tt() - c < work:
+            pass
+        if mono() > slot + T:
+            missed += 1
+    return {"n": n, "missed": missed}
+
+
 def solve_floor(rate: float, n: int) -> tuple[list[int], list[int]]:
     """The tick's solve (general-6-6, method auto, refined) on `n` noisy samples of a 1 kHz
     trajectory, twice: back to back, and each call after sleeping one period of `rate` Hz as a
@@ -193,6 +225,17 @@ def run(quick: bool) -> list[dict[str, Any]]:
         s = _scenario(rate, fd, duration, profile=True)
         out += _figures(s, rate, f"{rate:g} Hz", duration, miss_target)
         out += _split_figures(s, rate, f"{rate:g} Hz", floor_pct)
+        work = s["loop_cpu_percent"] / 100.0 / rate  # the loop thread's mean CPU per tick, waiting included
+        wf = work_floor(rate, duration, work, PHASE_TARGET)
+        wf_pct = 100.0 * wf["missed"] / wf["n"]
+        miss_pct = 100.0 * s["deadline_misses"] / max(1, s["ticks"])
+        out.append({"name": f"{rate:g} Hz work floor: slots missed by a loop burning the daemon's CPU per tick", "unit": "% of slots",
+                    "median": wf_pct, "p99": wf_pct, "n": wf["n"],
+                    "note": f"a loop doing nothing but {1e6 * work:.0f} us of thread CPU per period (the daemon loop thread's mean), starting "
+                            f"{PHASE_TARGET:g} T into each slot, {duration:g} s right after the daemon's run: {wf['missed']} slots ended late"})
+        ratio = miss_pct / wf_pct if wf_pct > 0 else (0.0 if miss_pct == 0 else float("inf"))
+        out.append({"name": f"{rate:g} Hz deadline misses / work floor", "unit": "x", "median": ratio, "p99": ratio, "n": s["ticks"],
+                    "note": f"{miss_pct:.3f} % of the daemon's ticks missed vs {wf_pct:.3f} % of the work floor's slots"})
         sc = syscalls_per_tick(rate, fd, 1.0 if quick else 5.0)
         if sc is not None:
             top = sorted(sc["per_tick"].items(), key=lambda kv: -kv[1])
