@@ -229,6 +229,15 @@ class FrameIO:
     def send(self, msg: can.Message) -> None:
         self.bus.send(msg)
 
+    def prepare(self, msgs: Sequence[Any]) -> Sequence[Any]:
+        """`msgs` as :meth:`send_prepared` takes them (here: themselves).  Done before a tick's
+        last freshness check, so that only the send itself is left after it."""
+        return msgs
+
+    def send_prepared(self, prepared: Sequence[Any]) -> int:
+        """:meth:`send_many` of what :meth:`prepare` made."""
+        return self.send_many(prepared)
+
     def send_many(self, msgs: Sequence[Any]) -> int:
         """Send `msgs` in order; how many went out.  A failure of the first frame raises (as
         :meth:`send`); a later one ends the call early and is raised by the next call (the
@@ -671,6 +680,13 @@ class SocketcanIO(FrameIO):
         """Send `msgs` in order with as few system calls as the kernel allows; how many went out
         before the first failure (the failure itself is raised when it is the first frame)."""
         return self.send_packed([pack_frame(m) for m in msgs])
+
+    def prepare(self, msgs: Sequence[Any]) -> Sequence[Any]:
+        """The frames packed as the kernel takes them (:func:`pack_frame`)."""
+        return [pack_frame(m) for m in msgs]
+
+    def send_prepared(self, prepared: Sequence[Any]) -> int:
+        return self.send_packed(prepared)
 
 
 def frame_io(bus: can.BusABC) -> FrameIO:

@@ -112,6 +112,7 @@ class Diagnostics:
     misses_late_start: int = 0
     misses_overrun: int = 0
     expired_at_send: int = 0  # valid when solved, older than max_age when sent: published stale (expire())
+    valid_sent_late: int = 0  # went out valid, but the send ended more than max_age after the set's receive time
     skipped_slots: int = 0
     measurement_errors: int = 0
     solver_errors: int = 0

@@ -47,7 +47,7 @@ import sys
 import threading
 import time
 from collections import Counter, deque
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import can
 
@@ -609,16 +609,34 @@ class Daemon:
                 self.drain_cut += 1
                 return
 
-    def _send(self, msgs: tuple[Any, ...]) -> float:
-        """Send the tick's frames (then record the ones that went out); the wall-clock time after the last send."""
+    def _send(self, out: TickOutput) -> tuple[TickOutput, float]:
+        """Send the tick's frames, their age checked once more just before (:func:`loop.expire`:
+        a pose older than ``max_sample_age`` by now goes out stale).  The frames are prepared
+        for the kernel first (packed, on SocketCAN), so that only the system call is left
+        between the check and the send.  Returns what went out and the wall-clock time after
+        the last send."""
+        io = self._io
+        if self.bus is None or io is None:
+            return expire(self.state, out, time.monotonic()), time.time()
+        prepared = io.prepare(out.messages)
+        checked = expire(self.state, out, time.monotonic())
+        if checked is not out:
+            prepared = io.prepare(checked.messages)
+        return checked, self._send_frames(checked.messages, prepared)
+
+    def _send_frames(self, msgs: tuple[Any, ...], prepared: Sequence[Any] | None = None) -> float:
+        """Send `msgs` (`prepared`: :meth:`FrameIO.prepare` of them), then record the ones that
+        went out; the wall-clock time after the last send."""
         io = self._io
         if self.bus is None or io is None:
             return time.time()
+        if prepared is None:
+            prepared = io.prepare(msgs)
         failed: list[int] | None = None
         i, n = 0, len(msgs)
         while i < n:
             try:
-                i += io.send_many(msgs[i:])  # SocketCAN: one sendmmsg for the tick; up to the first failure
+                i += io.send_prepared(prepared[i:])  # SocketCAN: one sendmmsg for the tick; up to the first failure
             except (can.CanError, OSError) as exc:  # frame i did not go out
                 self.send_errors += 1
                 failed = (failed or []) + [i]
@@ -809,12 +827,18 @@ class Daemon:
             c0 = tt()
             now = mono()
             self._fresh = False
-            state.rx_offset = time.time() - now  # bus timestamps (wall clock) -> monotonic, every tick
+            state.rx_offset = rx_offset = time.time() - now  # bus timestamps (wall clock) -> monotonic, every tick
             state, out = step(state, (), now)
-            out = expire(state, out, mono())  # still fresh now that it is solved and encoded?
             c1 = tt() if prof is not None else 0.0
-            t_send = self._send(out.messages)
+            out, t_send = self._send(out)  # its age checked again right before the send (loop.expire)
             c2 = tt() if prof is not None else 0.0
+            if out.valid and t_send - rx_offset - out.received > state.config.loop.max_age:
+                # the process lost its CPU inside the send, after the check: a frame out cannot be
+                # recalled, so it is counted (and a warning logged) rather than silent
+                d.valid_sent_late += 1
+                if d.valid_sent_late & (d.valid_sent_late - 1) == 0:  # 1, 2, 4, ...: no log flood
+                    log.warning("a valid pose left %.1f ms after its set was received (max_sample_age %.1f ms): %d so far",
+                                (t_send - rx_offset - out.received) * 1e3, state.config.loop.max_age * 1e3, d.valid_sent_late)
             if out.fresh:
                 if math.isfinite(out.newest_rx):
                     d.latency.push(t_send - out.newest_rx)
@@ -1096,6 +1120,8 @@ class Daemon:
             "phase_acquisitions": self.phase_acquisitions,
             "watchdog": {"interval_s": self.notifier.watchdog_interval, "sent": self.notifier.sent, "failures": self.notifier.failures},
             "receive_path": self._io.kind if self._io is not None else None,
+            "expired_at_send": d.expired_at_send,
+            "valid_sent_late": d.valid_sent_late,
             "gc": {"in_slack": self._gc_policy is not None, "passes": list(self.gc_passes), "forced": self.gc_forced},
             **({"tick_cpu_split_us": self.profile.per_tick_us()} if self.profile is not None else {}),
             **({key: w.summary(scale) for key, w, scale in self._windows()} if windows else {}),

@@ -591,7 +591,7 @@ def test_run_puts_the_threads_scheduling_back() -> None:
 
 
 def test_a_ticks_frames_go_out_in_one_batch_and_a_failed_frame_is_counted_alone() -> None:
-    """_send hands the tick's frames to FrameIO.send_many (one sendmmsg on SocketCAN); a frame
+    """_send_frames hands the tick's frames to FrameIO.send_prepared (one sendmmsg on SocketCAN); a frame
     that fails is counted and left out of what is recorded as sent, the frames after it still
     go out; a fatal errno (the interface went away) stops the tick's sends and fails the bus."""
     import errno
@@ -614,12 +614,12 @@ def test_a_ticks_frames_go_out_in_one_batch_and_a_failed_frame_is_counted_alone(
     d = Daemon(make_config(channel_name()), bus_factory=lambda: None, recorder=None)  # type: ignore[arg-type,return-value]
     bus = Bus({0x201: errno.ENOBUFS})
     d.bus, d._io = bus, FrameIO(bus)  # type: ignore[assignment,arg-type]
-    d._send(msgs)
+    d._send_frames(msgs)
     assert bus.sent == [0x200, 0x202, 0x203] and d.send_errors == 1 and d.frames_sent == 3
 
     failed: list[Exception] = []
     d._bus_failed = lambda exc, now: failed.append(exc)  # type: ignore[method-assign]
     bus = Bus({0x201: errno.ENODEV})
     d.bus, d._io = bus, FrameIO(bus)  # type: ignore[assignment,arg-type]
-    d._send(msgs)
+    d._send_frames(msgs)
     assert bus.sent == [0x200] and d.send_errors == 2 and d.frames_sent == 4 and len(failed) == 1

@@ -50,3 +50,58 @@ def test_a_pose_older_than_max_sample_age_when_sent_is_not_valid() -> None:
     # every solve took longer than max_sample_age: each went out stale, and was counted so
     assert all(x.status == "stale" and not x.valid for x, _ in solved)
     assert dt.daemon.state.diag.expired_at_send >= len(solved)
+
+
+def test_the_last_check_comes_after_the_frames_are_prepared_and_a_late_send_is_counted(monkeypatch: Any) -> None:
+    """The frames are prepared for the kernel (FrameIO.prepare: packed, on SocketCAN) before
+    the last age check, so only the send itself follows it.  A process that loses its CPU
+    inside the send (here: a send that takes longer than max_sample_age) cannot recall the
+    frame: it is counted in ``valid_sent_late``, not silent."""
+    from hexapose.daemon.bus import VirtualIO
+    from hexapose.daemon import loop as loop_mod
+    from hexapose.daemon import run as run_mod
+
+    ch = channel_name()
+    cfg = make_config(ch, loop={"rate_hz": 10.0, "max_sample_age_ms": 30.0})
+    g = cfg.geometry.geometry
+    home = Pose(g.home_position, g.home_quaternion)
+    order: list[str] = []
+
+    def solve(geometry: Any, measurement: Any, method: str, prior: Any = None, **kw: Any) -> Solution:
+        return Solution(pose=home, status=Status.UNIQUE, method="four_angles", refined=True, cost=0.5)
+
+    real_prepare, real_send, real_expire = VirtualIO.prepare, VirtualIO.send_prepared, loop_mod.expire
+
+    def prepare(self: Any, msgs: Any) -> Any:
+        order.append("prepare")
+        return real_prepare(self, msgs)
+
+    def expire(state: Any, out: Any, now: float) -> Any:
+        order.append("check")
+        return real_expire(state, out, now)
+
+    def slow_send(self: Any, prepared: Any) -> int:
+        order.append("send")
+        time.sleep(0.05)  # preempted inside the send: longer than max_sample_age
+        return real_send(self, prepared)
+
+    monkeypatch.setattr(VirtualIO, "prepare", prepare)
+    monkeypatch.setattr(VirtualIO, "send_prepared", slow_send)
+    monkeypatch.setattr(run_mod, "expire", expire)
+    sensors = Sensors(g, ch, rate_hz=10.0)
+    sensors.start()
+    try:
+        with DaemonThread(cfg, solve=solve) as dt:
+            dt.wait_for(lambda t: sum(x.fresh and x.valid for x in t) >= 3, timeout=60)
+            with dt._lock:
+                ticks = list(dt.ticks)
+    finally:
+        sensors.stop()
+    valid = [x for x in ticks if x.fresh and x.valid]
+    assert len(valid) >= 3
+    # each tick: prepare, check, send (a stale one is prepared again after the check)
+    first = order.index("send")
+    assert order[first - 2 : first + 1] == ["prepare", "check", "send"], order[:12]
+    assert all(order[i - 1] in ("check", "prepare") for i, x in enumerate(order) if x == "send")
+    diag = dt.daemon.diagnostics()
+    assert diag["valid_sent_late"] >= len(valid) and diag["valid_sent_late"] == dt.daemon.state.diag.valid_sent_late

@@ -184,6 +184,7 @@ def measure(channel: str, rate: float, duration: float, warmup: float, recording
         "valid_age_ms": {"max": max(ages) * 1e3 if ages else None, "over_max_age": sum(x > max_age for x in ages), "n": len(ages)},
         "catch_up": diag.get("catch_up"), "deadline_misses": diag.get("deadline_misses"),
         "receive_path": diag.get("receive_path"),
+        "expired_at_send": diag.get("expired_at_send"), "valid_sent_late": diag.get("valid_sent_late"),
         "capture_drops": {"floor": e2e.capture_drops(floor_log), "status": e2e.capture_drops(status_log)},  # candump -d
         "feeder_alive": feeder_alive, "feeder": feeder_out, "daemon_exit": daemon_rc, "machine": os.uname().release,
         "cpus": os.cpu_count(), "recorder_process": bool(b["recorder_pids"]),
@@ -217,6 +218,7 @@ def table(r: dict[str, Any]) -> str:
         ("frames the captures lost", f"{r['capture_drops']['floor']} (floor), {r['capture_drops']['status']} (status)"),
         ("valid pose age (max)", f"{r['valid_age_ms']['max']:.1f} ms, {r['valid_age_ms']['over_max_age']} over max_sample_age {r['max_sample_age_ms']:.1f} ms"
          if r["valid_age_ms"]["max"] is not None else "-"),
+        ("daemon: expired at send; sent late", f"{r.get('expired_at_send')}; {r.get('valid_sent_late')}  (stale after the last check; valid, send ended past max_sample_age)"),
     ]
     for who, sc in (r.get("syscalls") or {}).items():
         kinds = ", ".join(f"{k} {v:.1f}" for k, v in sc["by_kind"].items())
