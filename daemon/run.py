@@ -1036,6 +1036,7 @@ class Daemon:
         return (
             f"{st}{' (continuity)' if last is not None and last.continuity else ''}; bus {self.bus_state}; "
             f"{d.ticks} ticks, {d.deadline_misses} misses, {d.stale_ticks} stale; {lat_s}"
+            + (f"; {d.valid_sent_late} valid sent late" if d.valid_sent_late else "")
             + (f"; {d.mismatch.last.short}" if d.mismatch.last.mismatch else "")
         )
 

@@ -105,3 +105,4 @@ def test_the_last_check_comes_after_the_frames_are_prepared_and_a_late_send_is_c
     assert all(order[i - 1] in ("check", "prepare") for i, x in enumerate(order) if x == "send")
     diag = dt.daemon.diagnostics()
     assert diag["valid_sent_late"] >= len(valid) and diag["valid_sent_late"] == dt.daemon.state.diag.valid_sent_late
+    assert f"{diag['valid_sent_late']} valid sent late" in dt.daemon.one_line()  # systemd STATUS=, hexapose demo
