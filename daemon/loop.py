@@ -404,7 +404,7 @@ def expire(state: DaemonState, out: TickOutput, now: float) -> TickOutput:
     in ``expired_at_send``), with its frames encoded again.  Anything else is
     returned unchanged.
     """
-    if not out.valid or not now - out.received > state.config.loop.max_age:
+    if not _too_old(state, out, now):
         return out
     d = state.diag
     d.valid_ticks -= 1
@@ -419,6 +419,22 @@ def expire(state: DaemonState, out: TickOutput, now: float) -> TickOutput:
         object.__setattr__(late, "messages", tuple(state.encode(state, late)))
     state.last = late
     return late
+
+
+def sent_late(state: DaemonState, out: TickOutput, sent: float) -> bool:
+    """Whether `out`, which went out valid, left older than ``loop.max_age`` anyway: `sent`
+    (monotonic s) is when its send returned.  The process lost its CPU after :func:`expire`;
+    a frame that is out cannot be recalled, so it is counted (``valid_sent_late``)."""
+    if not _too_old(state, out, sent):
+        return False
+    state.diag.valid_sent_late += 1
+    return True
+
+
+def _too_old(state: DaemonState, out: TickOutput, now: float) -> bool:
+    """A valid output whose set is older than ``loop.max_age`` at `now` (the rule of
+    :func:`expire` and :func:`sent_late`)."""
+    return out.valid and now - out.received > state.config.loop.max_age
 
 
 def _solve(state: DaemonState, values: Mapping[str, float]) -> Solution | None:

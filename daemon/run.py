@@ -62,7 +62,7 @@ from hexapose.solvers.solution import METHOD_CODES, STATUS_CODES
 from .bus import FrameIO, frame_io, open_bus, sleep_until
 from .config import DaemonConfig
 from .live import LivePublisher
-from .loop import MAX_RX_AGE, DaemonState, TickOutput, expire, step
+from .loop import MAX_RX_AGE, DaemonState, TickOutput, expire, sent_late, step
 from .notify import Notifier
 from .garbage import GcPolicy
 from .schedule import DATA_CUTOFF, EARLY, MIN_GAP, PHASE_GAIN, PHASE_TARGET, RELOCK_SLOTS, Schedule, SlotPlan
@@ -628,8 +628,7 @@ class Daemon:
         """Send `msgs` (`prepared`: :meth:`FrameIO.prepare` of them), then record the ones that
         went out; the wall-clock time after the last send."""
         io = self._io
-        if self.bus is None or io is None:
-            return time.time()
+        assert io is not None  # :meth:`_send` sends only with a bus open
         if prepared is None:
             prepared = io.prepare(msgs)
         failed: list[int] | None = None
@@ -832,11 +831,8 @@ class Daemon:
             c1 = tt() if prof is not None else 0.0
             out, t_send = self._send(out)  # its age checked again right before the send (loop.expire)
             c2 = tt() if prof is not None else 0.0
-            if out.valid and t_send - rx_offset - out.received > state.config.loop.max_age:
-                # the process lost its CPU inside the send, after the check: a frame out cannot be
-                # recalled, so it is counted (and a warning logged) rather than silent
-                d.valid_sent_late += 1
-                if d.valid_sent_late & (d.valid_sent_late - 1) == 0:  # 1, 2, 4, ...: no log flood
+            if sent_late(state, out, t_send - rx_offset):  # counted; logged at the 1st, 2nd, 4th, ...
+                if d.valid_sent_late & (d.valid_sent_late - 1) == 0:
                     log.warning("a valid pose left %.1f ms after its set was received (max_sample_age %.1f ms): %d so far",
                                 (t_send - rx_offset - out.received) * 1e3, state.config.loop.max_age * 1e3, d.valid_sent_late)
             if out.fresh:

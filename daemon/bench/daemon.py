@@ -228,12 +228,12 @@ def run(quick: bool) -> list[dict[str, Any]]:
         work = s["loop_cpu_percent"] / 100.0 / rate  # the loop thread's mean CPU per tick, waiting included
         wf = work_floor(rate, duration, work, PHASE_TARGET)
         wf_pct = 100.0 * wf["missed"] / wf["n"]
-        miss_pct = 100.0 * s["deadline_misses"] / max(1, s["ticks"])
+        miss_pct = _miss_pct(s)
         out.append({"name": f"{rate:g} Hz work floor: slots missed by a loop burning the daemon's CPU per tick", "unit": "% of slots",
                     "median": wf_pct, "p99": wf_pct, "n": wf["n"],
                     "note": f"a loop doing nothing but {1e6 * work:.0f} us of thread CPU per period (the daemon loop thread's mean), starting "
                             f"{PHASE_TARGET:g} T into each slot, {duration:g} s right after the daemon's run: {wf['missed']} slots ended late"})
-        ratio = miss_pct / wf_pct if wf_pct > 0 else (0.0 if miss_pct == 0 else float("inf"))
+        ratio = _ratio(miss_pct, wf_pct)
         out.append({"name": f"{rate:g} Hz deadline misses / work floor", "unit": "x", "median": ratio, "p99": ratio, "n": s["ticks"],
                     "note": f"{miss_pct:.3f} % of the daemon's ticks missed vs {wf_pct:.3f} % of the work floor's slots"})
         sc = syscalls_per_tick(rate, fd, 1.0 if quick else 5.0)
@@ -294,6 +294,16 @@ def _figures(s: dict[str, Any], rate: float, tag: str, duration: float, miss_tar
     ]
 
 
+def _miss_pct(s: dict[str, Any]) -> float:
+    """The scenario's deadline misses, % of its ticks."""
+    return 100.0 * s["deadline_misses"] / max(1, s["ticks"])
+
+
+def _ratio(misses: float, floor: float) -> float:
+    """Misses against a floor (both % of ticks or slots): 0 when neither has any, inf when only the misses do."""
+    return misses / floor if floor > 0 else (0.0 if misses == 0 else float("inf"))
+
+
 def _split_figures(s: dict[str, Any], rate: float, tag: str, floor_pct: float) -> list[dict[str, Any]]:
     """The profiled run's CPU per tick by part, and its misses by cause against the floor."""
     diag = s.get("diagnostics", {})
@@ -315,8 +325,8 @@ def _split_figures(s: dict[str, Any], rate: float, tag: str, floor_pct: float) -
         figs.append({"name": f"{tag} CPU per tick with recording", "unit": "us", "median": total, "p99": total, "n": ticks, "target": "<= 200",
                      "note": f"loop thread {split['total']:.0f} us + recorder process {rec_child:.0f} us per tick (status and other threads not included)"})
     by = s.get("deadline_misses_by_cause", {})
-    miss_pct = 100.0 * s["deadline_misses"] / ticks
-    ratio = miss_pct / floor_pct if floor_pct > 0 else (0.0 if miss_pct == 0 else float("inf"))
+    miss_pct = _miss_pct(s)
+    ratio = _ratio(miss_pct, floor_pct)
     figs.append({"name": f"{tag} deadline misses / scheduler floor", "unit": "x", "median": ratio, "p99": ratio, "n": ticks, "target": "<= 1.5",
                  "note": f"{miss_pct:.3f} % of ticks missed vs {floor_pct:.3f} % of a do-nothing loop's wake-ups late; by cause: "
                          + ", ".join(f"{k} {v}" for k, v in by.items())})
