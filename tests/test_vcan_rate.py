@@ -10,9 +10,17 @@ Every actor is its own process on vcan0 (inside User-Mode Linux when the host ha
 - a second candump capturing the daemon's status frames only: the ticks as a consumer sees
   them (valid or not, and why).
 
-After a warm-up, utime + stime of each process (the daemon with its recorder child) are read
-from /proc/PID/stat at the start and the end of the measured window; frames and ticks are
-counted in the captures over the same window (kernel receive times).
+CPU: where the kernel charges short bursts of CPU to the process that ran them
+(:func:`e2e.accounting_follows_bursts`), utime + stime of each process (the daemon with its
+recorder child) are read from /proc/PID/stat at the start and the end of the measured window.
+User-Mode Linux 6.1 does not (tick accounting at 100 Hz on a jiffy-based scheduler clock: a
+process that wakes, works for a millisecond and sleeps is charged next to nothing), so there a
+``SCHED_IDLE`` soaker (:class:`e2e.Soaker`) measures what the others leave of the guest's one
+CPU, in phases: with nothing else running (its idle rate), with the feeder alone, with the
+feeder and the C floor (candump's CPU per frame), and, after the measured window, with the
+daemon too (the daemon's CPU per tick: what that phase adds, less the status capture's frames
+at candump's cost).  The soaker is stopped while the window's ticks are timed.
+Frames and ticks are counted in the captures over the window (kernel receive times).
 
 A measurement, not a timing test: it asserts only what holds at any speed (the feeder and the
 daemon ran through the window, the frames arrived, every tick is a solve or says ``stale`` or
@@ -26,7 +34,8 @@ CAN, recording on).  The full measurement of docs/daemon-timing.md is one comman
 Settings (environment): ``HEXAPOSE_RATE_HZ`` (default 200), ``HEXAPOSE_RATE_S`` (measured
 window, default 10), ``HEXAPOSE_RATE_WARMUP_S`` (default 5), ``HEXAPOSE_RATE_PROFILE``
 (``classic``, ``fd`` or ``both``; default classic), ``HEXAPOSE_RATE_RECORDING`` (``on``,
-``off`` or ``both``; default on), ``HEXAPOSE_RATE_OUT`` (a JSON file, appended one line per
+``off`` or ``both``; default on), ``HEXAPOSE_RATE_PHASE_S`` (each soaker phase, default 3),
+``HEXAPOSE_RATE_OUT`` (a JSON file, appended one line per
 case), ``HEXAPOSE_RATE_STRACE=1`` (attach ``strace -f -c`` to the feeder and to the daemon
 with its recorder child for the measured window and report system calls per sample and per
 tick by kind; strace slows both a lot, so that run's rates and CPU say nothing).
@@ -87,28 +96,49 @@ def _attach_strace(name: str, pids: list[int], wd: Path) -> e2e.Proc:
     return e2e.Proc(f"strace-{name}", cmd, wd)
 
 
-def measure(channel: str, rate: float, duration: float, warmup: float, recording: bool, fd: bool, strace: bool) -> dict[str, Any]:
+def measure(channel: str, rate: float, duration: float, warmup: float, recording: bool, fd: bool, strace: bool,
+            phase: float = 3.0) -> dict[str, Any]:
     wd = e2e.workdir("hxk")
     lay = e2e.Layout.from_dbc(FD_DBC if fd else e2e.DBC_PATH)
     sock = wd / "s.sock"
     floor_log, status_log = wd / "floor.log", wd / "status.log"
-    floor = e2e.start_candump(channel, floor_log, wd, filters=FLOOR_FILTER, name="candump-floor")
-    status_cap = e2e.start_candump(channel, status_log, wd, filters=f"{lay.status_id:03X}:7FF", name="candump-status")
-    daemon = feeder = None
+    # where the kernel does not charge short bursts of CPU to the process (User-Mode Linux), a
+    # soaker measures the CPU instead, phase by phase: the feeder alone, then with the C floor,
+    # then with the daemon; each one's CPU is the difference (module docstring)
+    soak = None if e2e.accounting_follows_bursts() else e2e.Soaker(wd)
+    floor = status_cap = daemon = feeder = None
+    phases: dict[str, tuple[e2e.Mark, e2e.Mark]] = {}
+    all_ticks = 0
+
+    def soak_phase(name: str) -> None:
+        if soak is not None:
+            time.sleep(1.0)  # what was just started is past its start-up
+            a_ = soak.mark()
+            time.sleep(phase)
+            phases[name] = (a_, soak.mark())
+
     try:
+        if soak is not None:
+            soak.calibrate(phase)
+        feeder = e2e.start_feeder(channel, rate, 3600.0, wd / "truth.jsonl", wd, seed=3, extra=["--fd"] if fd else [])
+        if not e2e.wait_for_frame(channel, 0x100, 0x7E0, timeout=180.0):
+            raise AssertionError(f"no frames from the feeder: {feeder.stderr()[-2000:]}")
+        soak_phase("feeder")
+        floor = e2e.start_candump(channel, floor_log, wd, filters=FLOOR_FILTER, name="candump-floor")
+        soak_phase("feeder+floor")
+        if soak is not None:
+            soak.pause()  # not while the ticks are timed: a busy guest answers timers later
+        status_cap = e2e.start_candump(channel, status_log, wd, filters=f"{lay.status_id:03X}:7FF", name="candump-status")
         cfg = e2e.daemon_config(wd / "hexapose.toml", channel, rate, sock, recording=(wd / "logs") if recording else None)
         if fd:
             text = cfg.read_text().replace('channel = "', 'fd = true\nchannel = "', 1)
             cfg.write_text(text)
         daemon = e2e.start_daemon(cfg, sock, wd)
         max_age = float(e2e.query_status(sock)["config"]["loop"]["max_sample_age_ms"]) / 1e3
-        feeder = e2e.start_feeder(channel, rate, warmup + duration + 30.0, wd / "truth.jsonl", wd, seed=3,
-                                  extra=["--fd"] if fd else [])
-        # the feeder is sending once the daemon has received frames
         end = time.monotonic() + 180
         while e2e.query_status(sock)["diagnostics"]["frames"]["received"] == 0:
             if time.monotonic() > end or not feeder.alive():
-                raise AssertionError(f"no frames from the feeder: {feeder.stderr()[-2000:]}")
+                raise AssertionError(f"no frames reach the daemon: {feeder.stderr()[-2000:]}")
             time.sleep(0.5)
         time.sleep(warmup)
 
@@ -125,6 +155,11 @@ def measure(channel: str, rate: float, duration: float, warmup: float, recording
         a = snap()
         time.sleep(duration)
         b = snap()
+        if soak is not None:  # everything still running: the CPU window
+            soak.resume()
+            ticks_before = e2e.query_status(sock)["diagnostics"]["ticks"]
+            soak_phase("all")
+            all_ticks = e2e.query_status(sock)["diagnostics"]["ticks"] - ticks_before
         for t in tracers:
             t.stop(signal.SIGINT, timeout=60)
         feeder_alive = feeder.alive()
@@ -136,8 +171,11 @@ def measure(channel: str, rate: float, duration: float, warmup: float, recording
         for p in (feeder, daemon):
             if p is not None and p.alive():
                 p.stop(signal.SIGKILL)
-        floor.stop(signal.SIGINT)
-        status_cap.stop(signal.SIGINT)
+        for c in (floor, status_cap):
+            if c is not None:
+                c.stop(signal.SIGINT)
+        if soak is not None:
+            soak.stop()
     t0, t1 = a["wall"], b["wall"]
     all_inputs = e2e.parse_candump(floor_log, fd=fd)
     inputs = [f for f in all_inputs if t0 <= f.ts < t1]
@@ -167,8 +205,13 @@ def measure(channel: str, rate: float, duration: float, warmup: float, recording
             if rx:
                 ages.append(ts - rx[-1])
     wall = t1 - t0
-    cpu = {k: b[k] - a[k] for k in ("daemon", "floor", "status_cap", "feeder")}
     n_in = len(inputs)
+    if soak is None:
+        cpu = {k: b[k] - a[k] for k in ("daemon", "floor", "status_cap", "feeder")}
+        cpu_method = "utime + stime, /proc/PID/stat"
+    else:
+        cpu = e2e.soaked_cpu(soak, phases, [f.ts for f in all_inputs], all_ticks, wall, n_in, len(ticks))
+        cpu_method = f"a SCHED_IDLE soaker, {phase:g} s phases (this kernel does not charge short bursts of CPU)"
     samples = n_in / max(1, len(required))
     res: dict[str, Any] = {
         "profile": "fd" if fd else "classic", "rate_hz": rate, "window_s": wall, "recording": recording,
@@ -187,7 +230,7 @@ def measure(channel: str, rate: float, duration: float, warmup: float, recording
         "expired_at_send": diag.get("expired_at_send"), "valid_sent_late": diag.get("valid_sent_late"),
         "capture_drops": {"floor": e2e.capture_drops(floor_log), "status": e2e.capture_drops(status_log)},  # candump -d
         "feeder_alive": feeder_alive, "feeder": feeder_out, "daemon_exit": daemon_rc, "machine": os.uname().release,
-        "cpus": os.cpu_count(), "recorder_process": bool(b["recorder_pids"]),
+        "cpus": os.cpu_count(), "recorder_process": bool(b["recorder_pids"]), "cpu_method": cpu_method,
     }
     if strace:
         res["syscalls"] = {}
@@ -212,6 +255,7 @@ def table(r: dict[str, Any]) -> str:
         ("CPU per frame, daemon", f"{pf['daemon']:.0f} us" + ("  (with its recorder child)" if r["recorder_process"] else "") if pf["daemon"] is not None else "-"),
         ("CPU per frame, candump", f"{pf['floor']:.0f} us  (the C floor)" if pf["floor"] is not None else "-"),
         ("daemon / candump", f"{ratio:.1f} x"),
+        ("CPU measured by", r.get("cpu_method", "-")),
         ("CPU per tick, daemon", f"{r['daemon_cpu_per_tick_us']:.0f} us" if r["daemon_cpu_per_tick_us"] else "-"),
         ("CPU per sample, feeder", f"{r['feeder_cpu_per_sample_us']:.0f} us" if r["feeder_cpu_per_sample_us"] else "-"),
         ("CPU share of the window", ", ".join(f"{k} {100 * v:.0f} %" for k, v in r["cpu_share"].items())),
@@ -237,7 +281,8 @@ def test_daemon_at_rate_on_vcan_with_the_simulator_in_its_own_process(vcan_chann
     strace = os.environ.get("HEXAPOSE_RATE_STRACE", "") not in ("", "0")
     if strace and shutil.which("strace") is None:
         pytest.skip("HEXAPOSE_RATE_STRACE needs strace")
-    r = measure(vcan_channel, rate, seconds, warmup, recording, profile == "fd", strace)
+    phase = float(os.environ.get("HEXAPOSE_RATE_PHASE_S", "3"))
+    r = measure(vcan_channel, rate, seconds, warmup, recording, profile == "fd", strace, phase)
     with capsys.disabled():
         print(f"\n{table(r)}\n", flush=True)
     out = os.environ.get("HEXAPOSE_RATE_OUT")

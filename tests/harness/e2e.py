@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import math
+import mmap
 import os
 import re
 import shutil
@@ -359,6 +360,156 @@ def cpu_seconds(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as fh:
         rest = fh.read().rsplit(")", 1)[1].split()
     return (int(rest[11]) + int(rest[12])) / CLK_TCK  # fields 14 and 15 of proc(5)
+
+
+def accounting_follows_bursts(bursts: int = 40, burst_s: float = 0.001, period_s: float = 0.005) -> bool:
+    """Whether this kernel charges short bursts of CPU to the process that ran them, as a
+    periodic daemon uses it: `bursts` spins of `burst_s`, each at the start of a `period_s`
+    slot (absolute deadlines, like the daemon's loop).  A kernel that samples the running
+    process at its timer tick charges such a process about nothing or about a whole tick per
+    hit, depending on how the slots line up with its tick (User-Mode Linux 6.1: tick
+    accounting at 100 Hz with a jiffy-based scheduler clock; /proc/PID/stat,
+    /proc/PID/schedstat and the process's own process_time read 0.0 for 0.8 s of such spins).
+    True when the charge is within a factor of two of what was spun."""
+    spun = 0.0
+    c0 = time.process_time()
+    t = time.monotonic()
+    for _ in range(bursts):
+        t += period_s
+        time.sleep(max(0.0, t - time.monotonic()))
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < burst_s:
+            pass
+        spun += time.perf_counter() - t0
+    return 0.5 * spun <= time.process_time() - c0 <= 2.0 * spun
+
+
+_SOAK = r"""
+import mmap, os, struct, sys
+os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+with open(sys.argv[1], "r+b") as fh:
+    m = mmap.mmap(fh.fileno(), 8)
+pack, n = struct.pack_into, 0
+while True:
+    x = 0
+    for i in range(5000):  # a fixed block of work, no system call
+        x += i
+    n += 1
+    pack("<Q", m, 0, n)
+"""
+
+
+class Soaker:
+    """CPU used by everything else on a one-CPU machine, without the kernel's accounting.
+
+    A ``SCHED_IDLE`` process (it runs only when no other process wants the CPU, and a waking
+    one preempts it at once) counts fixed blocks of pure computation into a shared page.  Over
+    an interval, the share of the CPU the others took is one minus its block rate there over
+    its rate with nothing else running (:meth:`calibrate`).  It includes the kernel's work for
+    them (system calls, the CAN stack), which is what they cost the machine.  A busy machine
+    answers timers later than an idle one (in User-Mode Linux the guest's kernel must first stop
+    the soaker's host process), so :meth:`pause` it while anything else is timed."""
+
+    def __init__(self, workdir: Path):
+        self.path = workdir / "soak.page"
+        self.path.write_bytes(bytes(8))
+        self.proc = Proc("soaker", [sys.executable, "-c", _SOAK, str(self.path)], workdir)
+        self._fh = open(self.path, "rb")
+        self._page = mmap.mmap(self._fh.fileno(), 8, access=mmap.ACCESS_READ)
+        self.idle_rate: float | None = None
+        end = time.monotonic() + 60.0
+        while self.blocks() == 0:  # started (Python's start-up is seconds in User-Mode Linux)
+            if time.monotonic() > end or not self.proc.alive():
+                raise RuntimeError(f"the soaker did not start: {self.proc.stderr()[-2000:]}")
+            time.sleep(0.05)
+
+    def blocks(self) -> int:
+        return int.from_bytes(self._page[:8], "little")
+
+    def mark(self) -> "Mark":
+        """(wall-clock time, blocks so far): the start or end of an interval."""
+        return time.time(), self.blocks()
+
+    def calibrate(self, seconds: float, parts: int = 5) -> float:
+        """The block rate with nothing else running (the caller starts nothing meanwhile): the
+        highest of `parts` equal intervals, since anything else that runs (a process still
+        finishing, the host taking the CPU away) only lowers it."""
+        rates = []
+        for _ in range(parts):
+            a = self.mark()
+            time.sleep(seconds / parts)
+            b = self.mark()
+            rates.append((b[1] - a[1]) / (b[0] - a[0]))
+        self.idle_rate = max(rates)
+        return self.idle_rate
+
+    def busy(self, a: "Mark", b: "Mark") -> float:
+        """CPU seconds the other processes used between marks `a` and `b`."""
+        assert self.idle_rate, "calibrate first"
+        wall = b[0] - a[0]
+        return max(0.0, wall - (b[1] - a[1]) / self.idle_rate)
+
+    def pause(self) -> None:
+        """Stop it (SIGSTOP): the machine idles as it would without it, e.g. while a timing is measured."""
+        os.kill(self.proc.pid, signal.SIGSTOP)
+
+    def resume(self) -> None:
+        os.kill(self.proc.pid, signal.SIGCONT)
+
+    def stop(self) -> None:
+        self.proc.stop(signal.SIGKILL)
+        self._page.close()
+        self._fh.close()
+
+
+Mark = tuple[float, int]
+"""A :class:`Soaker` reading: (wall-clock time, blocks so far)."""
+
+
+def soaked_cpu(soak: Soaker, phases: dict[str, tuple[Mark, Mark]], input_times: Sequence[float], all_ticks: int,
+               wall: float, n_in: int, n_status: int) -> dict[str, float]:
+    """CPU seconds of each process over a measured window of `wall` s with `n_in` sensor frames
+    and `n_status` status frames, from the soaker's phases (start and end marks): ``feeder``
+    (the feeder alone), ``feeder+floor`` (and candump), ``all`` (and the daemon, which made
+    `all_ticks` ticks in it).  `input_times`: every sensor frame's receive time (wall clock).
+
+    The feeder's share of the CPU is its phase's; candump's CPU per frame is what its phase adds
+    to that, over the frames in it; the daemon's per tick is what ``all`` adds to both (less the
+    status capture: the same candump doing the same work for one frame per tick)."""
+    (fa, fb), (ca, cb), (wa, wb) = phases["feeder"], phases["feeder+floor"], phases["all"]
+    feeder_share = soak.busy(fa, fb) / (fb[0] - fa[0])
+
+    def frames(a: Mark, b: Mark) -> int:
+        return sum(1 for t in input_times if a[0] <= t < b[0])
+
+    floor_per_frame = max(0.0, soak.busy(ca, cb) - feeder_share * (cb[0] - ca[0])) / max(1, frames(ca, cb))
+    busy_all = soak.busy(wa, wb) - feeder_share * (wb[0] - wa[0]) - floor_per_frame * (frames(wa, wb) + all_ticks)
+    daemon_per_tick = max(0.0, busy_all) / max(1, all_ticks)
+    return {"feeder": feeder_share * wall, "floor": floor_per_frame * n_in, "status_cap": floor_per_frame * n_status,
+            "daemon": daemon_per_tick * n_status}
+
+
+def wait_for_frame(channel: str, can_id: int, mask: int, timeout: float) -> bool:
+    """Whether a frame matching `can_id`/`mask` appears on `channel` within `timeout` s (a raw
+    CAN socket of its own: nothing else is started to see it)."""
+    import socket as so
+
+    s = so.socket(so.AF_CAN, so.SOCK_RAW, so.CAN_RAW)
+    try:
+        s.setsockopt(so.SOL_CAN_RAW, so.CAN_RAW_FILTER, struct.pack("=II", can_id, mask))
+        try:
+            s.setsockopt(so.SOL_CAN_RAW, so.CAN_RAW_FD_FRAMES, 1)
+        except OSError:
+            pass
+        s.bind((channel,))
+        s.settimeout(timeout)
+        try:
+            s.recv(72)
+            return True
+        except (TimeoutError, so.timeout):
+            return False
+    finally:
+        s.close()
 
 
 def children(pid: int) -> list[int]:
