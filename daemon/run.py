@@ -54,6 +54,7 @@ import can
 from hexapose.dbc.errors import BusError
 from hexapose.replay.errors import RecordingError
 from hexapose.replay.recorder import hexapose_version
+from hexapose.replay import format as fmt
 from hexapose.replay.format import FramePacker
 from hexapose.replay.recorder import RecorderLike
 from hexapose.solvers.errors import HexaposeError
@@ -193,7 +194,7 @@ class Daemon:
         self.state = DaemonState.from_config(config, modulo=modulo, solve=solve, encode=self._encode)
         self.recorder: RecorderLike | None = self._make_recorder() if recorder == "config" else recorder
         self._rx_rows, self._tx_rows = FramePacker(), FramePacker()  # the tick's frames, for the recorder
-        # a compact log keeps only scalars of the solution record: build just those (tick_record)
+        # a compact log keeps one Ticks row per tick: built straight from the decision (tick_row)
         self._compact_log = getattr(self.recorder, "encoding", None) == "compact"
         self.recording_error: str | None = None
         self._fatal: RecordingError | None = None
@@ -932,10 +933,14 @@ class Daemon:
         self._pack_sent()
         rec.frames_out(self._tx_rows.take())
         t_ns = int(t_send * 1e9)
+        if self._compact_log:  # one packed row per tick; the pose only for the 3D view's transform
+            pose = out.pose if out.valid else None
+            rec.tick(t_ns, fmt.pack_tick(self.tick_row(out, t_ns)), (pose.position, pose.quaternion) if pose is not None else None)
+            return
         latest = self.state.assembler.latest
         if out.fresh and latest is not None:
             rec.sample_set(int(latest.newest_rx * 1e9) if math.isfinite(latest.newest_rx) else t_ns, latest.sample, latest.values)
-        rec.solution(t_ns, self.tick_record(out, t_send) if self._compact_log else self.solution_record(out, t_send))
+        rec.solution(t_ns, self.solution_record(out, t_send))
 
     def solution_record(self, out: TickOutput, t_send: float) -> dict[str, Any]:
         """The tick's decision as recorded (hexapose.replay's solution topic)."""
@@ -945,22 +950,25 @@ class Daemon:
             rec["solution"] = sol.to_dict()
         return rec
 
-    def tick_record(self, out: TickOutput, t_send: float) -> dict[str, Any]:
-        """:meth:`solution_record` as the compact log keeps it (``[recording] encoding =
-        "compact"``): the same keys, and of the solver's record only its scalars and its
-        degrees of freedom (no candidates, residuals or second copy of the pose: a compact
-        Ticks row and the FrameTransform take none of them, and building them was most of the
-        recording's CPU per tick)."""
-        rec = _decision(self.state.diag.ticks, out, t_send)
-        sol = out.solution
-        if sol is not None and out.fresh:
-            cost, cond = sol.cost, sol.condition
-            rec["solution"] = {
-                "status": sol.status.value, "method": sol.method, "cost": float(cost) if math.isfinite(cost) else None,
-                "condition": float(cond) if math.isfinite(cond) else None, "iterations": sol.iterations, "refined": sol.refined,
-                "worst": sol.worst, "message": sol.message, "dof": len(sol.residuals) - 6,
-            }
-        return rec
+    def tick_row(self, out: TickOutput, t_ns: int) -> tuple[Any, ...]:
+        """The tick's Ticks row as a compact log keeps it (``[recording] encoding = "compact"``),
+        straight from the decision (:func:`hexapose.replay.format.tick_values`): the row
+        :meth:`solution_record` would give, with the latency exact in ns (the send's time minus
+        the set's newest receive time), and no record, candidates or residuals built for it."""
+        sol = out.solution if out.fresh else None
+        latency = None
+        if out.fresh:
+            rx = out.newest_rx
+            latency = t_ns - int(rx * 1e9) if math.isfinite(rx) else 0
+        if sol is None:
+            return fmt.tick_values(t_ns, self.state.diag.ticks, out.sample, out.status_code, valid=out.valid, continuity=out.continuity,
+                                   fresh=out.fresh, solved=False, solve_time_s=out.solve_time, latency_ns=latency,
+                                   age_s=out.age if math.isfinite(out.age) else None)
+        cost = sol.cost
+        return fmt.tick_values(t_ns, self.state.diag.ticks, out.sample, out.status_code, valid=out.valid, continuity=out.continuity,
+                               fresh=out.fresh, solved=True, solver_status=sol.status.value, method=sol.method,
+                               cost=cost if math.isfinite(cost) else math.nan, dof=len(sol.residuals) - 6, worst=sol.worst,
+                               solve_time_s=out.solve_time, latency_ns=latency, age_s=out.age if math.isfinite(out.age) else None)
 
     def _periodic_steps(self) -> Iterator[None]:
         """Once a second: systemd STATUS= (when it changed) and a diagnostics record, in

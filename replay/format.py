@@ -778,48 +778,95 @@ def _u32_ns(seconds: Any) -> int:
     return min(NO_U32 - 1, max(0, int(round(seconds * 1e9))))
 
 
-def tick_row(t_ns: int, record: Mapping[str, Any], set_ns: int | None = None) -> tuple[Any, ...]:
-    """The Ticks row (values of :data:`TICK_COLUMNS`, ints but the float cost) of one solution
-    record (shape :data:`SOLUTION_SCHEMA`); `set_ns`: the set's newest receive time (ns) when the
-    tick solved a set, which makes latency_ns exact.  cost, dof and worst come from the solver's
-    result in ``record["solution"]`` (its "cost", "residuals" or "dof", and "worst")."""
-    sol = record.get("solution")
-    fl = (T_VALID if record.get("valid") else 0) | (T_CONTINUITY if record.get("continuity") else 0) | (T_FRESH if record.get("fresh") else 0)
-    s_status = method = dof = worst = NO_CODE
-    cost = math.nan
-    if type(sol) is dict or isinstance(sol, Mapping):  # the dict first: typing's isinstance was a fifth of a row
+def tick_values(t_ns: int, tick: int, sample: int | None, status_code: int, *, valid: bool, continuity: bool, fresh: bool,
+                solved: bool, solver_status: str | None = None, method: str | None = None, cost: float = math.nan,
+                dof: int | None = None, worst: str | None = None, solve_time_s: float | None = None,
+                latency_ns: int | None = None, age_s: float | None = None) -> tuple[Any, ...]:
+    """The Ticks row of one tick (values of :data:`TICK_COLUMNS`, ints but the float cost): the
+    one place where a tick's decision becomes its row (codes, flag bits, the "none" values).
+
+    t_ns: log time (ns, wall clock); latency_ns: t_ns minus the set's newest receive time, None
+    when no set was solved; solve_time_s, age_s: seconds, None when not known; solved: the tick
+    ran the solver (then solver_status, method, cost (NaN: none), dof and worst describe it; a
+    worst name outside the table is not kept)."""
+    fl = (T_VALID if valid else 0) | (T_CONTINUITY if continuity else 0) | (T_FRESH if fresh else 0)
+    s_status = m = d = w = NO_CODE
+    c = math.nan
+    if solved:
         fl |= T_SOLVED
-        s_status = STATUS_CODES.get(str(sol.get("status")), NO_CODE)
-        method = METHOD_CODES.get(str(sol.get("method")), NO_CODE)
-        c = sol.get("cost")
-        if isinstance(c, (int, float)):
-            cost = float(c)  # NaN stays NaN: no cost
-        d = solution_dof(sol)
-        if d is not None:
-            dof = min(NO_CODE - 1, max(0, d))
-        w = sol.get("worst")
-        if w:
-            worst = WORST_CODES.get(str(w), NO_CODE)  # a name outside the table is not kept
-    sample = record.get("sample")
-    if set_ns is not None:
-        latency = int(t_ns) - int(set_ns)
-    else:
-        lat = record.get("latency_s")
-        latency = int(round(lat * 1e9)) if isinstance(lat, (int, float)) and math.isfinite(lat) else NO_I64
-    code = record.get("status_code")
-    if not isinstance(code, int):
-        code = STATUS_CODES.get(str(record.get("status")), NO_CODE)
+        s_status = STATUS_CODES.get(str(solver_status), NO_CODE)
+        m = METHOD_CODES.get(str(method), NO_CODE)
+        c = float(cost)
+        if dof is not None:
+            d = min(NO_CODE - 1, max(0, dof))
+        if worst:
+            w = WORST_CODES.get(str(worst), NO_CODE)
     return (
-        int(t_ns), int(record.get("tick") or 0) & 0xFFFFFFFF, -1 if sample is None else int(sample), code & 0xFF, fl,
-        s_status, method, _u32_ns(record.get("solve_time_s")), latency, _u32_ns(record.get("age_s")),
-        cost, dof, worst,
+        int(t_ns), int(tick) & 0xFFFFFFFF, -1 if sample is None else int(sample), status_code & 0xFF, fl,
+        s_status, m, _u32_ns(solve_time_s), NO_I64 if latency_ns is None else int(latency_ns), _u32_ns(age_s),
+        c, d, w,
     )
 
 
-def encode_ticks_block(rows: Sequence[tuple[Any, ...]], columns: tuple[tuple[str, str], ...] = TICK_COLUMNS) -> bytes:
-    """One Ticks message from :func:`tick_row` rows (compact-2).  `columns`: TICK_COLUMNS_1 writes
-    a compact-1 message (the first ten values of each row), for tests of the old layout."""
+def tick_row(t_ns: int, record: Mapping[str, Any], set_ns: int | None = None) -> tuple[Any, ...]:
+    """:func:`tick_values` of one solution record (shape :data:`SOLUTION_SCHEMA`); `set_ns`: the
+    set's newest receive time (ns) when the tick solved a set, which makes latency_ns exact.
+    cost, dof and worst come from the solver's result in ``record["solution"]`` (its "cost",
+    "residuals" or "dof", and "worst")."""
+    sol = record.get("solution")
+    solved = type(sol) is dict or isinstance(sol, Mapping)  # the dict first: typing's isinstance was a fifth of a row
+    cost = math.nan
+    dof = None
+    if solved:
+        assert sol is not None
+        c = sol.get("cost")
+        if isinstance(c, (int, float)):
+            cost = float(c)  # NaN stays NaN: no cost
+        dof = solution_dof(sol)
+    if set_ns is not None:
+        latency: int | None = int(t_ns) - int(set_ns)
+    else:
+        lat = record.get("latency_s")
+        latency = int(round(lat * 1e9)) if isinstance(lat, (int, float)) and math.isfinite(lat) else None
+    code = record.get("status_code")
+    if not isinstance(code, int):
+        code = STATUS_CODES.get(str(record.get("status")), NO_CODE)
+    return tick_values(
+        t_ns, record.get("tick") or 0, record.get("sample"), code, valid=bool(record.get("valid")),
+        continuity=bool(record.get("continuity")), fresh=bool(record.get("fresh")), solved=solved,
+        solver_status=sol.get("status") if solved else None, method=sol.get("method") if solved else None,  # type: ignore[union-attr]
+        cost=cost, dof=dof, worst=sol.get("worst") if solved else None,  # type: ignore[union-attr]
+        solve_time_s=record.get("solve_time_s"), latency_ns=latency, age_s=record.get("age_s"),
+    )
+
+
+#: One Ticks row packed as the recorder carries it between the daemon and its writer (the
+#: columns of :data:`TICK_COLUMNS` in order, little-endian, no padding), and the numpy dtype that
+#: reads many of them at once.
+TICK_ROW = struct.Struct("<" + "".join({"<u8": "Q", "<u4": "I", "<i4": "i", "u1": "B", "<i8": "q", "<f4": "f"}[dt] for _, dt in TICK_COLUMNS))
+TICK_ROW_DTYPE = np.dtype([(name, dt) for name, dt in TICK_COLUMNS])
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+def pack_tick(row: tuple[Any, ...]) -> bytes:
+    """A :func:`tick_values` row packed (:data:`TICK_ROW`); a cost beyond float32 becomes +-inf,
+    as the Ticks column would store it."""
+    cost = row[10]
+    if not -_F32_MAX <= cost <= _F32_MAX and cost == cost:
+        row = (*row[:10], math.copysign(math.inf, cost), *row[11:])
+    return TICK_ROW.pack(*row)
+
+
+def encode_ticks_block(rows: Sequence[tuple[Any, ...]] | bytes, columns: tuple[tuple[str, str], ...] = TICK_COLUMNS) -> bytes:
+    """One Ticks message (compact-2) from :func:`tick_values` rows, or from the same rows packed
+    back to back (:func:`pack_tick`).  `columns`: TICK_COLUMNS_1 writes a compact-1 message (the
+    first ten values of each row), for tests of the old layout."""
     w = _Cdr()
+    if isinstance(rows, (bytes, bytearray, memoryview)):
+        packed = np.frombuffer(rows, TICK_ROW_DTYPE)
+        for name, dt in columns:
+            w.seq(packed[name], dt)
+        return w.bytes()
     cols = list(zip(*rows)) if rows else [()] * len(columns)
     for (_name, dt), col in zip(columns, cols):
         w.seq(np.asarray(col, dtype=np.dtype(dt).newbyteorder("=") if dt != "u1" else np.uint8), dt)
@@ -872,6 +919,16 @@ def tick_records(cols: Mapping[str, np.ndarray]) -> list[tuple[int, dict[str, An
             }
         out.append((t, rec))
     return out
+
+
+def tick_record_of(row: bytes, pose: tuple[Sequence[float], Sequence[float]] | None = None) -> dict[str, Any]:
+    """The solution record (:data:`SOLUTION_SCHEMA`) of one packed Ticks row (:func:`pack_tick`),
+    with `pose` ((position, quaternion) or None) as its pose."""
+    packed = np.frombuffer(row, TICK_ROW_DTYPE, count=1)
+    _, rec = tick_records({name: packed[name] for name, _ in TICK_COLUMNS})[0]
+    if pose is not None:
+        rec["pose"] = {"position": [float(x) for x in pose[0]], "quaternion": [float(x) for x in pose[1]]}
+    return rec
 
 
 #: topic -> the schema of its compact encoding.

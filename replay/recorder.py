@@ -47,7 +47,7 @@ import socket
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable, Mapping, Protocol, runtime_checkable
+from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
@@ -179,6 +179,10 @@ class RecorderLike(Protocol):
         """One tick's decision (format.SOLUTION_SCHEMA shape), t_ns: when its frames were sent."""
         ...
 
+    def tick(self, t_ns: int, row: bytes, pose: tuple[Sequence[float], Sequence[float]] | None = None) -> None:
+        """One tick's decision as its packed Ticks row (format.pack_tick), and its valid pose or None."""
+        ...
+
     def diagnostics(self, t_ns: int, record: Mapping[str, Any]) -> None:
         """The daemon's diagnostics (about once a second)."""
         ...
@@ -301,7 +305,7 @@ class Recorder:
         self._blk_rows: list[list[bytes]] = [[], []]
         self._blk_t0 = [0, 0, 0]
         self._blk_n = [0, 0, 0]
-        self._blk_ticks: list[tuple[int, ...]] = []
+        self._blk_ticks: list[bytes] = []  # the open Ticks block: packed rows (fmt.pack_tick)
         self._tf_last = -(2**63)  # log time of the last FrameTransform written (compact: 20 Hz at most)
         self._pending_set: int | None = None
         dbc_bytes = _read_source(dbc, "DBC") if dbc is not None else shipped_dbc(fd)
@@ -396,6 +400,23 @@ class Recorder:
         pose also goes to /hexapose/platform_tf as a foxglove.FrameTransform."""
         if self._accepting and len(self._q) < self.queue_size:
             self._q.append((_SOLUTION, t_ns, record))
+        else:
+            self._drop(_SOLUTION)
+
+    def tick(self, t_ns: int, row: bytes, pose: tuple[Sequence[float], Sequence[float]] | None = None) -> None:
+        """Record one tick's decision as its packed Ticks row (compact encoding only): what
+        :meth:`solution` records from a record, built by the caller without the record
+        (:func:`hexapose.replay.format.tick_values`, then :func:`~hexapose.replay.format.pack_tick`).
+
+        pose: (position (3,) m, quaternion (4,) w,x,y,z) of a valid pose, for
+        /hexapose/platform_tf (at most every TF_EVERY_NS), or None.  In the JSON encoding the
+        row is recorded as the record it decodes to (:func:`~hexapose.replay.format.tick_records`:
+        the row's fields, not a whole solver result)."""
+        if not self._compact:
+            self.solution(t_ns, fmt.tick_record_of(row, pose))
+            return
+        if self._accepting and len(self._q) < self.queue_size:
+            self._q.append((_SOLUTION, t_ns, row, pose))
         else:
             self._drop(_SOLUTION)
 
@@ -642,13 +663,19 @@ class Recorder:
                     self._flush_ticks()
                 if not ticks:
                     t0[2] = t
-                set_ns = self._pending_set if rec.get("fresh") else None
-                self._pending_set = None
-                ticks.append(fmt.tick_row(t, rec, set_ns))
-                pose = rec.get("pose")
-                if pose and rec.get("valid", True) is not False and t - self._tf_last >= fmt.TF_EVERY_NS:
+                if type(rec) is bytes:  # tick(): the row packed by the caller, and a valid pose or None
+                    ticks.append(rec)
+                    pose = item[3]
+                    position, quaternion = pose if pose else (None, None)
+                else:
+                    set_ns = self._pending_set if rec.get("fresh") else None
+                    self._pending_set = None
+                    ticks.append(fmt.pack_tick(fmt.tick_row(t, rec, set_ns)))
+                    pose = rec.get("pose") if rec.get("valid", True) is not False else None
+                    position, quaternion = (pose["position"], pose["quaternion"]) if pose else (None, None)
+                if pose and t - self._tf_last >= fmt.TF_EVERY_NS:
                     self._tf_last = t
-                    w.add_message(self._ch[fmt.TOPIC_TF], t, fmt.encode_tf(t, pose["position"], pose["quaternion"]), t)
+                    w.add_message(self._ch[fmt.TOPIC_TF], t, fmt.encode_tf(t, position, quaternion), t)
                     by[5] += 1
                 by[3] += 1
                 n += 1
@@ -698,13 +725,13 @@ class Recorder:
 
     def _flush_ticks(self) -> None:
         """Write the open Ticks block."""
-        ticks = list(self._blk_ticks)
-        if not ticks:
+        if not self._blk_ticks:
             return
+        rows = b"".join(self._blk_ticks)  # packed rows (fmt.pack_tick)
         self._blk_ticks.clear()  # in place: the writer loop holds this list
         assert self._writer is not None
-        t0 = ticks[0][0]
-        self._writer.add_message(self._ch[fmt.TOPIC_SOLUTION], t0, fmt.encode_ticks_block(ticks), t0)
+        t0 = int.from_bytes(rows[:8], "little")  # the first row's t_ns
+        self._writer.add_message(self._ch[fmt.TOPIC_SOLUTION], t0, fmt.encode_ticks_block(rows), t0)
 
     def _flush_blocks(self) -> None:
         if self._compact and self._writer is not None:

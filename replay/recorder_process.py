@@ -51,7 +51,7 @@ import sys
 import threading
 import time
 from collections import deque
-from typing import Any, Iterator, Mapping
+from typing import Any, Iterator, Mapping, Sequence
 
 
 from . import format as fmt
@@ -161,6 +161,7 @@ class RecorderProcess:
         self._accepting = False
         self._rotate_req = False
         self._next_send = 0.0
+        self._tf_last = -(2**63)  # log time of the last pose sent for /hexapose/platform_tf (tick())
         self._sock: socket.socket | None = None
         self._proc: subprocess.Popen[bytes] | None = None
         self._lock = threading.Lock()  # state reads (status thread and loop thread)
@@ -232,10 +233,31 @@ class RecorderProcess:
         if self._accepting:
             self._take_single()
             self._batch.append((_SOLUTION, t_ns, record))
-            now = time.monotonic()
-            if now >= self._next_send or len(self._batch) >= _BATCH_ITEMS or self._rotate_req:
-                self._next_send = now + SEND_EVERY_S
-                self.flush()
+            self._maybe_send()
+        else:
+            self._dropped[_SOLUTION] += 1
+
+    def _maybe_send(self) -> None:
+        """After a tick's records: hand the batch over when SEND_EVERY_S has passed (or it is big)."""
+        now = time.monotonic()
+        if now >= self._next_send or len(self._batch) >= _BATCH_ITEMS or self._rotate_req:
+            self._next_send = now + SEND_EVERY_S
+            self.flush()
+
+    def tick(self, t_ns: int, row: bytes, pose: tuple[Sequence[float], Sequence[float]] | None = None) -> None:
+        """Record one tick's packed Ticks row (:meth:`Recorder.tick`), then hand the tick's
+        records to the child.  Only a pose the child will write (one each TF_EVERY_NS) is
+        converted and sent."""
+        if self._accepting:
+            self._take_single()
+            if pose is not None:
+                if t_ns - self._tf_last >= fmt.TF_EVERY_NS:
+                    self._tf_last = t_ns
+                    pose = ([float(x) for x in pose[0]], [float(x) for x in pose[1]])  # plain floats: marshal
+                else:
+                    pose = None
+            self._batch.append((_SOLUTION, t_ns, row, pose))
+            self._maybe_send()
         else:
             self._dropped[_SOLUTION] += 1
 
@@ -549,7 +571,10 @@ def _feed(rec: Recorder, items: list[tuple[Any, ...]]) -> None:
         elif kind == _SAMPLE:
             rec.sample_set(it[1], it[2], it[3])
         elif kind == _SOLUTION:
-            rec.solution(it[1], it[2])
+            if len(it) == 4:  # tick(): a packed row and a pose
+                rec.tick(it[1], it[2], it[3])
+            else:
+                rec.solution(it[1], it[2])
         else:
             rec.diagnostics(it[1], it[2])
 

@@ -266,9 +266,10 @@ def test_compact_1_ticks_blocks_are_gathered_with_their_own_columns() -> None:
     assert R._tick_shape(cut) is None
 
 
-def test_the_compact_tick_record_gives_the_same_ticks_row() -> None:
-    """Daemon.tick_record (what a compact log is fed) has the keys of solution_record and gives
-    the same Ticks row and FrameTransform pose, for a solved tick, a re-published one and no_data."""
+def test_the_compact_tick_row_is_the_row_of_the_full_record() -> None:
+    """Daemon.tick_row (what a compact log is fed, straight from the decision) is the Ticks row
+    of solution_record with the set's receive time, packed and unpacked unchanged, and the
+    transform's pose is the record's: for a solved tick, a re-published one and no_data."""
     from types import SimpleNamespace
 
     from hexapose.daemon.loop import TickOutput
@@ -288,13 +289,25 @@ def test_the_compact_tick_record_gives_the_same_ticks_row() -> None:
         TickOutput(now=1.004, status="no_data", valid=False, continuity=False, pose=None, solution=None, sample=None,
                    fresh=False, newest_rx=math.nan, age=math.inf, solve_time=0.0),
     ]
+    solved = 0
     for out in outs:
-        full = Daemon.solution_record(fake, out, out.now + 1e-4)  # type: ignore[arg-type]
-        slim = Daemon.tick_record(fake, out, out.now + 1e-4)  # type: ignore[arg-type]
-        assert set(slim) == set(full)
-        assert fmt.tick_row(10**18, slim, 10**18 - 5) == fmt.tick_row(10**18, full, 10**18 - 5)
-        assert fmt.tick_row(10**18, slim) == fmt.tick_row(10**18, full)
-        assert slim["pose"] == full["pose"]
+        t_send = out.now + 1e-4
+        t_ns = int(t_send * 1e9)
+        full = Daemon.solution_record(fake, out, t_send)  # type: ignore[arg-type]
+        row = Daemon.tick_row(fake, out, t_ns)  # type: ignore[arg-type]
+        set_ns = int(out.newest_rx * 1e9) if out.fresh else None
+        want = fmt.tick_row(t_ns, full, set_ns)
+        assert row == want or all(a == b or (a != a and b != b) for a, b in zip(row, want))  # NaN cost equals NaN
+        want32 = (*want[:10], float(np.float32(want[10])), *want[11:])  # the cost column is float32
+        assert all(a == b or (a != a and b != b) for a, b in zip(fmt.TICK_ROW.unpack(fmt.pack_tick(row)), want32))
+        back = fmt.tick_record_of(fmt.pack_tick(row))
+        assert (back["tick"], back["status"], back["valid"], back["fresh"]) == (7, full["status"], full["valid"], full["fresh"])
         if "solution" in full:
-            want = {k: v for k, v in full["solution"].items() if k not in ("pose", "candidates", "residuals")}
-            assert want | {"dof": len(full["solution"]["residuals"]) - 6} == slim["solution"]
+            solved += 1
+            assert row[len(fmt.TICK_COLUMNS_1) + 1] == len(full["solution"]["residuals"]) - 6
+            assert back["solution"]["method"] == full["solution"]["method"]
+        assert (out.pose.to_dict() if out.valid and out.pose is not None else None) == (full["pose"] if full["valid"] else None)
+    assert solved == 1
+    # a cost beyond float32 is stored as inf, as the column would hold it (struct would refuse it)
+    big = fmt.tick_values(1, 1, 1, 0, valid=False, continuity=False, fresh=True, solved=True, solver_status="unique", method="auto", cost=1e300)
+    assert fmt.TICK_ROW.unpack(fmt.pack_tick(big))[10] == math.inf
