@@ -233,14 +233,16 @@ class RecorderProcess:
         if self._accepting:
             self._take_single()
             self._batch.append((_SOLUTION, t_ns, record))
-            self._maybe_send()
+            self._maybe_send(t_ns)
         else:
             self._dropped[_SOLUTION] += 1
 
-    def _maybe_send(self) -> None:
-        """After a tick's records: hand the batch over when SEND_EVERY_S has passed (or it is big)."""
-        now = time.monotonic()
-        if now >= self._next_send or len(self._batch) >= _BATCH_ITEMS or self._rotate_req:
+    def _maybe_send(self, t_ns: int) -> None:
+        """After a tick's records: hand the batch over when SEND_EVERY_S has passed (or it is
+        big).  Timed by the tick's own wall-clock time (no clock read: a system call where there
+        is no vDSO); a clock set back sends at once rather than waiting for it to catch up."""
+        now = t_ns * 1e-9
+        if now >= self._next_send or now < self._next_send - 2 * SEND_EVERY_S or len(self._batch) >= _BATCH_ITEMS or self._rotate_req:
             self._next_send = now + SEND_EVERY_S
             self.flush()
 
@@ -257,7 +259,7 @@ class RecorderProcess:
                 else:
                     pose = None
             self._batch.append((_SOLUTION, t_ns, row, pose))
-            self._maybe_send()
+            self._maybe_send(t_ns)
         else:
             self._dropped[_SOLUTION] += 1
 

@@ -227,3 +227,62 @@ def test_both_recorders_implement_the_protocol(tmp_path: Path) -> None:
                 assert gp == wp, (cls.__name__, m, gp, wp)
     assert isinstance(Recorder(tmp_path / "a", fsync=False), RecorderLike)
     assert isinstance(RecorderProcess(tmp_path / "b", fsync=False), RecorderLike)
+
+
+def _feed_ticks(rec: object, n: int) -> None:
+    """What the daemon feeds a compact log: one packed Ticks row per tick, a pose when valid."""
+    from hexapose.replay import format as fmt
+
+    for k in range(n):
+        t = 1_700_000_000_000_000_000 + k * 1_000_000  # 1 kHz
+        row = fmt.tick_values(t, k, k % 65536, 0, valid=k % 5 != 0, continuity=False, fresh=True, solved=True,
+                              solver_status="unique", method="four_angles", cost=0.5, dof=4, solve_time_s=3e-5,
+                              latency_ns=200_000, age_s=2e-4)
+        pose = ((0.0, 0.001 * k, 0.5), (1.0, 0.0, 0.0, 0.0)) if k % 5 != 0 else None
+        rec.tick(t, fmt.pack_tick(row), pose)  # type: ignore[attr-defined]
+
+
+def test_tick_rows_give_the_same_log_in_both_recorders(tmp_path: Path) -> None:
+    rp = RecorderProcess(tmp_path / "p", fsync=False).start()
+    _feed_ticks(rp, 2000)
+    rp.close()
+    ref = Recorder(tmp_path / "t", fsync=False).start()
+    _feed_ticks(ref, 2000)
+    ref.close()
+    got, want = _counts(rp.files[0]), _counts(ref.files[0])
+    assert got["/hexapose/solution"] == want["/hexapose/solution"] == 2000
+    assert got["/hexapose/platform_tf"] == want["/hexapose/platform_tf"] == 40  # 2 s at 20 Hz
+    with Log(rp.files[0]) as a, Log(ref.files[0]) as b:
+        sa, sb = list(a.solutions()), list(b.solutions())
+    assert sa == sb
+    t, rec = sa[7]
+    assert (rec["tick"], rec["sample"], rec["valid"], rec["solution"]["method"], rec["latency_s"]) == (7, 7, True, "four_angles", 2e-4)
+
+
+def test_a_tick_row_in_a_json_log_is_recorded_as_its_record(tmp_path: Path) -> None:
+    ref = Recorder(tmp_path / "j", fsync=False, encoding="json").start()
+    _feed_ticks(ref, 10)
+    ref.close()
+    with Log(ref.files[0]) as log:
+        sols = list(log.solutions())
+    assert [r["tick"] for _, r in sols] == list(range(10))
+    assert sols[1][1]["pose"]["position"] == [0.0, 0.001, 0.5] and sols[0][1]["valid"] is False
+
+
+def test_the_batch_is_sent_by_the_ticks_own_time(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every SEND_EVERY_S of tick time (no clock read), and at once after the wall clock was set back."""
+    from hexapose.replay import recorder_process as RP
+
+    rp = RecorderProcess(tmp_path, fsync=False)
+    sent: list[int] = []
+    monkeypatch.setattr(rp, "flush", lambda: sent.append(len(rp._batch)))
+    rp._accepting = True
+    t0 = 1_700_000_000_000_000_000
+    step = 1_000_000  # 1 kHz
+    for k in range(100):
+        rp.tick(t0 + k * step, b"r")
+    every = round(RP.SEND_EVERY_S * 1e9 / step)
+    assert sent == [k + 1 for k in range(0, 100, every)]  # the first tick, then one per SEND_EVERY_S (batch never emptied here)
+    n = len(sent)
+    rp.tick(t0 - 3600 * 10**9, b"r")  # the clock set back an hour
+    assert len(sent) == n + 1
