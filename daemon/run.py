@@ -538,23 +538,24 @@ class Daemon:
         """Receive until monotonic `t_end`; with `stop_on_fresh`, return as soon as a newer
         coherent set is complete, but not before `not_before`.  Every wake-up reads all
         queued frames (:meth:`_drain`); a backlog left by the previous pass is read first.
-        `now`: the caller's monotonic reading just before (none: read the clock).  The clock is
-        read again only when time may have passed: each read is a system call where there is
-        no vDSO (User-Mode Linux: tens of microseconds)."""
+        `now`: the caller's monotonic reading just before, which decides whether to sleep (a
+        clock read is a system call where there is no vDSO, tens of microseconds in User-Mode
+        Linux; a reading that is late by a backlog's drain only makes the absolute sleep return
+        at once).  The waits below read the clock afresh: a reading taken before frames were
+        decoded would let a wait run past `t_end`."""
         mono = time.monotonic
-        t = now
         if self._backlog and self.bus is not None:
-            t = self._drain()
+            self._drain()
         if stop_on_fresh and not self._fresh and self.bus is not None:
             # the sensors are periodic: sleep until just before the next set is due, then read
             # it in one go (a set that comes early waits at most NAP_LEAD T plus timer slack)
             due = min(self._next_due, t_end)
-            rem = due - (t if t is not None else mono())
+            rem = due - (now if now is not None else mono())
             if rem > 5e-5:
                 sleep_until(due)  # one clock_nanosleep (time.sleep reads the clock once more)
-                t = self._drain()
+                self._drain()
         while not self._stop:
-            now, t = (t if t is not None else mono()), None
+            now = mono()
             if stop_on_fresh and self._fresh:
                 if now >= not_before:
                     return
@@ -581,16 +582,15 @@ class Daemon:
                 self._bus_failed(exc, mono())
                 continue
             if msg is not None:
-                t_read = mono()
-                self._on_frames((msg,), t_read)
-                t = self._drain(t_read + DRAIN_BUDGET_S)
+                t = mono()
+                self._on_frames((msg,), t)
+                self._drain(t + DRAIN_BUDGET_S)
 
-    def _drain(self, t_limit: float | None = None) -> float | None:
+    def _drain(self, t_limit: float | None = None) -> None:
         """Read every frame already queued (no waiting), in chunks, until the queue is empty or
         monotonic `t_limit` (None: DRAIN_BUDGET_S after the first read, which saves a clock
         read: one system call, tens of microseconds in User-Mode Linux); a pass cut by the
-        limit leaves ``_backlog`` set.  Returns the monotonic time of its last read (what the
-        caller would read next), or None (no bus, or the bus failed)."""
+        limit leaves ``_backlog`` set."""
         io = self._io
         batch = self._batch
         mono = time.monotonic
@@ -602,19 +602,18 @@ class Daemon:
             except (can.CanError, OSError, ValueError) as exc:
                 self._on_frames(batch, mono())
                 self._bus_failed(exc, mono())
-                return None
+                return
             now = mono()
             self._on_frames(batch, now)
             if dry:
                 self._backlog = False
-                return now
+                return
             if t_limit is None:
                 t_limit = now + DRAIN_BUDGET_S
             elif now >= t_limit:
                 self._backlog = True
                 self.drain_cut += 1
-                return now
-        return None
+                return
 
     def _send(self, out: TickOutput) -> tuple[TickOutput, float]:
         """Send the tick's frames, their age checked once more just before (:func:`loop.expire`:
