@@ -120,7 +120,10 @@ def measure(channel: str, rate: float, duration: float, warmup: float, recording
     try:
         if soak is not None:
             soak.calibrate(phase)
-        feeder = e2e.start_feeder(channel, rate, 3600.0, wd / "truth.jsonl", wd, seed=3, extra=["--fd"] if fd else [])
+        # long enough for the daemon's start (up to 180 s in the guest) and every phase, and short
+        # enough that hexapose sim encodes the whole run before it sends (PREPARE_MAX_SAMPLES)
+        feeder = e2e.start_feeder(channel, rate, warmup + duration + 4 * phase + 180.0, wd / "truth.jsonl", wd, seed=3,
+                                  extra=["--fd"] if fd else [])
         if not e2e.wait_for_frame(channel, 0x100, 0x7E0, timeout=180.0):
             raise AssertionError(f"no frames from the feeder: {feeder.stderr()[-2000:]}")
         soak_phase("feeder")
@@ -149,19 +152,23 @@ def measure(channel: str, rate: float, duration: float, warmup: float, recording
                     "feeder": sum(e2e.tree_cpu(feeder.pid).values()), "frames": d["frames"]["received"], "ticks": d["ticks"]}
 
         tracers = []
+        traced: list[tuple[float, int]] = []  # (wall time, ticks) when strace attached and when it detached
         if strace:
+            traced.append((time.time(), e2e.query_status(sock)["diagnostics"]["ticks"]))
             tracers = [_attach_strace("feeder", [feeder.pid], wd), _attach_strace("daemon", [daemon.pid, *e2e.children(daemon.pid)], wd)]
             time.sleep(2.0)  # attached (strace stops each thread once to attach)
         a = snap()
         time.sleep(duration)
         b = snap()
+        for t in tracers:
+            t.stop(signal.SIGINT, timeout=60)
+        if strace:
+            traced.append((time.time(), e2e.query_status(sock)["diagnostics"]["ticks"]))
         if soak is not None:  # everything still running: the CPU window
             soak.resume()
             ticks_before = e2e.query_status(sock)["diagnostics"]["ticks"]
             soak_phase("all")
             all_ticks = e2e.query_status(sock)["diagnostics"]["ticks"] - ticks_before
-        for t in tracers:
-            t.stop(signal.SIGINT, timeout=60)
         feeder_alive = feeder.alive()
         diag = e2e.query_status(sock)["diagnostics"]
         feeder.stop(signal.SIGINT, timeout=60)
@@ -234,7 +241,10 @@ def measure(channel: str, rate: float, duration: float, warmup: float, recording
     }
     if strace:
         res["syscalls"] = {}
-        for name, per, n in (("feeder", "sample", round(samples)), ("daemon", "tick", b["ticks"] - a["ticks"])):
+        # per sample and per tick of the whole traced interval (attach to detach), not only the window
+        (ta, ka), (tb, kb) = traced
+        traced_samples = sum(1 for f in all_inputs if ta <= f.ts < tb) / max(1, len(required))
+        for name, per, n in (("feeder", "sample", round(traced_samples)), ("daemon", "tick", kb - ka)):
             counts_ = _strace_counts(wd / f"{name}.strace")
             res["syscalls"][name] = {"per": per, "n": n, "total": sum(counts_.values()),
                                      "by_kind": {k: v / max(1, n) for k, v in sorted(counts_.items(), key=lambda kv: -kv[1]) if v >= max(1, n) // 20}}
