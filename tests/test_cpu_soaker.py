@@ -28,18 +28,19 @@ def test_busy_is_the_time_the_soaker_did_not_get() -> None:
 
 def test_each_process_gets_what_its_phase_adds() -> None:
     s = _soaker(1000.0)
-    # feeder alone 10 s: 10 % of the CPU; with candump 10 s: 2 s busy over 1000 frames (1 ms per
-    # frame after the feeder's 1 s); everything 10 s: 6 s busy, 1000 frames and 200 ticks
+    # feeder alone 10 s: 10 % of the CPU.  Everything 10 s: 50 % (200 ticks, 1000 sensor frames);
+    # with a second candump 10 s: 60 %, over 1000 frames (1 ms per frame); without the daemon 10 s: 20 %
     phases = {"feeder": ((0.0, 0), (10.0, 9_000)),
-              "feeder+floor": ((20.0, 0), (30.0, 8_000)),
-              "all": ((40.0, 0), (50.0, 4_000))}
-    times = [20.0 + i * 0.01 for i in range(1000)] + [40.0 + i * 0.01 for i in range(1000)]
+              "all": ((100.0, 0), (110.0, 5_000)),
+              "all+candump": ((120.0, 0), (130.0, 4_000)),
+              "no_daemon": ((140.0, 0), (150.0, 8_000))}
+    times = [120.0 + i * 0.01 for i in range(1000)]
     cpu = e2e.soaked_cpu(s, phases, times, all_ticks=200, wall=60.0, n_in=6000, n_status=1200)
     assert cpu["feeder"] == pytest.approx(0.1 * 60.0)
     assert cpu["floor"] == pytest.approx(1e-3 * 6000)
     assert cpu["status_cap"] == pytest.approx(1e-3 * 1200)
-    # all: 6 s - feeder 1 s - candump 1 ms x (1000 sensor + 200 status frames) = 3.8 s over 200 ticks
-    assert cpu["daemon"] == pytest.approx(3.8 / 200 * 1200)
+    # the daemon's phase adds 30 % of 10 s = 3 s, less the status capture's 200 frames at 1 ms: 2.8 s over 200 ticks
+    assert cpu["daemon"] == pytest.approx(2.8 / 200 * 1200)
 
 
 def test_missing_calibration_is_an_error() -> None:

@@ -16,10 +16,11 @@ recorder child) are read from /proc/PID/stat at the start and the end of the mea
 User-Mode Linux 6.1 does not (tick accounting at 100 Hz on a jiffy-based scheduler clock: a
 process that wakes, works for a millisecond and sleeps is charged next to nothing), so there a
 ``SCHED_IDLE`` soaker (:class:`e2e.Soaker`) measures what the others leave of the guest's one
-CPU, in phases: with nothing else running (its idle rate), with the feeder alone, with the
-feeder and the C floor (candump's CPU per frame), and, after the measured window, with the
-daemon too (the daemon's CPU per tick: what that phase adds, less the status capture's frames
-at candump's cost).  The soaker is stopped while the window's ticks are timed.
+CPU, in phases: with nothing else running (its idle rate), with the feeder alone, and after
+the measured window: everything; everything and a second candump on the floor's frames
+(candump's CPU per frame: what it adds); everything but the daemon, just after it stopped (the
+daemon's CPU per tick: what it adds, less the status capture's work at candump's cost per
+frame).  The soaker is stopped while the window's ticks are timed.
 Frames and ticks are counted in the captures over the window (kernel receive times).
 
 A measurement, not a timing test: it asserts only what holds at any speed (the feeder and the
@@ -103,16 +104,16 @@ def measure(channel: str, rate: float, duration: float, warmup: float, recording
     sock = wd / "s.sock"
     floor_log, status_log = wd / "floor.log", wd / "status.log"
     # where the kernel does not charge short bursts of CPU to the process (User-Mode Linux), a
-    # soaker measures the CPU instead, phase by phase: the feeder alone, then with the C floor,
-    # then with the daemon; each one's CPU is the difference (module docstring)
+    # soaker measures the CPU instead: each process's CPU is what a phase with it running adds
+    # to an adjacent phase without it (module docstring)
     soak = None if e2e.accounting_follows_bursts() else e2e.Soaker(wd)
-    floor = status_cap = daemon = feeder = None
+    floor = status_cap = daemon = feeder = extra = None
     phases: dict[str, tuple[e2e.Mark, e2e.Mark]] = {}
     all_ticks = 0
 
     def soak_phase(name: str) -> None:
         if soak is not None:
-            time.sleep(1.0)  # what was just started is past its start-up
+            time.sleep(1.0)  # what was just started or stopped is past it
             a_ = soak.mark()
             time.sleep(phase)
             phases[name] = (a_, soak.mark())
@@ -122,15 +123,14 @@ def measure(channel: str, rate: float, duration: float, warmup: float, recording
             soak.calibrate(phase)
         # long enough for the daemon's start (up to 180 s in the guest) and every phase, and short
         # enough that hexapose sim encodes the whole run before it sends (PREPARE_MAX_SAMPLES)
-        feeder = e2e.start_feeder(channel, rate, warmup + duration + 4 * phase + 180.0, wd / "truth.jsonl", wd, seed=3,
+        feeder = e2e.start_feeder(channel, rate, warmup + duration + 5 * phase + 240.0, wd / "truth.jsonl", wd, seed=3,
                                   extra=["--fd"] if fd else [])
         if not e2e.wait_for_frame(channel, 0x100, 0x7E0, timeout=180.0):
             raise AssertionError(f"no frames from the feeder: {feeder.stderr()[-2000:]}")
         soak_phase("feeder")
-        floor = e2e.start_candump(channel, floor_log, wd, filters=FLOOR_FILTER, name="candump-floor")
-        soak_phase("feeder+floor")
         if soak is not None:
             soak.pause()  # not while the ticks are timed: a busy guest answers timers later
+        floor = e2e.start_candump(channel, floor_log, wd, filters=FLOOR_FILTER, name="candump-floor")
         status_cap = e2e.start_candump(channel, status_log, wd, filters=f"{lay.status_id:03X}:7FF", name="candump-status")
         cfg = e2e.daemon_config(wd / "hexapose.toml", channel, rate, sock, recording=(wd / "logs") if recording else None)
         if fd:
@@ -164,22 +164,27 @@ def measure(channel: str, rate: float, duration: float, warmup: float, recording
             t.stop(signal.SIGINT, timeout=60)
         if strace:
             traced.append((time.time(), e2e.query_status(sock)["diagnostics"]["ticks"]))
-        if soak is not None:  # everything still running: the CPU window
+        feeder_alive = feeder.alive()
+        diag = e2e.query_status(sock)["diagnostics"]  # the daemon's counts before the soaker runs again
+        if soak is not None:  # everything still running: the CPU phases
             soak.resume()
             ticks_before = e2e.query_status(sock)["diagnostics"]["ticks"]
             soak_phase("all")
             all_ticks = e2e.query_status(sock)["diagnostics"]["ticks"] - ticks_before
-        feeder_alive = feeder.alive()
-        diag = e2e.query_status(sock)["diagnostics"]
-        feeder.stop(signal.SIGINT, timeout=60)
+            # a second candump on the same frames: what it adds is candump's CPU for them
+            extra = e2e.start_candump(channel, wd / "extra.log", wd, filters=FLOOR_FILTER, name="candump-extra")
+            soak_phase("all+candump")
+            extra.stop(signal.SIGINT)
         daemon_rc = daemon.stop(signal.SIGTERM, timeout=120)
+        soak_phase("no_daemon")  # what the daemon's phase adds to this is the daemon's
+        feeder.stop(signal.SIGINT, timeout=60)
         feeder_out = e2e.feeder_stats(feeder)
     finally:
         for p in (feeder, daemon):
             if p is not None and p.alive():
                 p.stop(signal.SIGKILL)
-        for c in (floor, status_cap):
-            if c is not None:
+        for c in (floor, status_cap, extra):
+            if c is not None and c.alive():
                 c.stop(signal.SIGINT)
         if soak is not None:
             soak.stop()

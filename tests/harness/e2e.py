@@ -470,22 +470,30 @@ def soaked_cpu(soak: Soaker, phases: dict[str, tuple[Mark, Mark]], input_times: 
                wall: float, n_in: int, n_status: int) -> dict[str, float]:
     """CPU seconds of each process over a measured window of `wall` s with `n_in` sensor frames
     and `n_status` status frames, from the soaker's phases (start and end marks): ``feeder``
-    (the feeder alone), ``feeder+floor`` (and candump), ``all`` (and the daemon, which made
-    `all_ticks` ticks in it).  `input_times`: every sensor frame's receive time (wall clock).
+    (the feeder alone), ``all`` (feeder, the C floor, the status capture and the daemon, which
+    made `all_ticks` ticks in it), ``all+candump`` (and a second candump on the floor's frames)
+    and ``no_daemon`` (all but the daemon, just after it stopped).  `input_times`: every sensor
+    frame's receive time (wall clock).
 
-    The feeder's share of the CPU is its phase's; candump's CPU per frame is what its phase adds
-    to that, over the frames in it; the daemon's per tick is what ``all`` adds to both (less the
-    status capture: the same candump doing the same work for one frame per tick)."""
-    (fa, fb), (ca, cb), (wa, wb) = phases["feeder"], phases["feeder+floor"], phases["all"]
-    feeder_share = soak.busy(fa, fb) / (fb[0] - fa[0])
+    Each process's CPU is what a phase with it adds to the adjacent phase without it: candump's
+    per frame from ``all+candump`` over ``all``, the daemon's per tick from ``all`` over
+    ``no_daemon`` (less the status capture's work for its one frame per tick, at candump's cost
+    per frame), the feeder's share of the CPU from its phase alone."""
 
-    def frames(a: Mark, b: Mark) -> int:
+    def share(name: str) -> float:
+        a, b = phases[name]
+        return soak.busy(a, b) / (b[0] - a[0])
+
+    def frames(name: str) -> int:
+        a, b = phases[name]
         return sum(1 for t in input_times if a[0] <= t < b[0])
 
-    floor_per_frame = max(0.0, soak.busy(ca, cb) - feeder_share * (cb[0] - ca[0])) / max(1, frames(ca, cb))
-    busy_all = soak.busy(wa, wb) - feeder_share * (wb[0] - wa[0]) - floor_per_frame * (frames(wa, wb) + all_ticks)
-    daemon_per_tick = max(0.0, busy_all) / max(1, all_ticks)
-    return {"feeder": feeder_share * wall, "floor": floor_per_frame * n_in, "status_cap": floor_per_frame * n_status,
+    (wa, wb) = phases["all"]
+    all_s = wb[0] - wa[0]
+    ca, cb = phases["all+candump"]
+    floor_per_frame = max(0.0, (share("all+candump") - share("all")) * (cb[0] - ca[0])) / max(1, frames("all+candump"))
+    daemon_per_tick = max(0.0, (share("all") - share("no_daemon")) * all_s - floor_per_frame * all_ticks) / max(1, all_ticks)
+    return {"feeder": share("feeder") * wall, "floor": floor_per_frame * n_in, "status_cap": floor_per_frame * n_status,
             "daemon": daemon_per_tick * n_status}
 
 
