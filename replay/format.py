@@ -921,7 +921,7 @@ def tick_records(cols: Mapping[str, np.ndarray]) -> list[tuple[int, dict[str, An
     return out
 
 
-def tick_record_of(row: bytes, pose: tuple[Sequence[float], Sequence[float]] | None = None) -> dict[str, Any]:
+def tick_record_of(row: bytes, pose: tuple[Iterable[float], Iterable[float]] | None = None) -> dict[str, Any]:
     """The solution record (:data:`SOLUTION_SCHEMA`) of one packed Ticks row (:func:`pack_tick`),
     with `pose` ((position, quaternion) or None) as its pose."""
     packed = np.frombuffer(row, TICK_ROW_DTYPE, count=1)

@@ -47,7 +47,7 @@ import socket
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
+from typing import Any, Callable, Iterable, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
@@ -179,7 +179,7 @@ class RecorderLike(Protocol):
         """One tick's decision (format.SOLUTION_SCHEMA shape), t_ns: when its frames were sent."""
         ...
 
-    def tick(self, t_ns: int, row: bytes, pose: tuple[Sequence[float], Sequence[float]] | None = None) -> None:
+    def tick(self, t_ns: int, row: bytes, pose: tuple[Iterable[float], Iterable[float]] | None = None) -> None:
         """One tick's decision as its packed Ticks row (format.pack_tick), and its valid pose or None."""
         ...
 
@@ -403,7 +403,7 @@ class Recorder:
         else:
             self._drop(_SOLUTION)
 
-    def tick(self, t_ns: int, row: bytes, pose: tuple[Sequence[float], Sequence[float]] | None = None) -> None:
+    def tick(self, t_ns: int, row: bytes, pose: tuple[Iterable[float], Iterable[float]] | None = None) -> None:
         """Record one tick's decision as its packed Ticks row (compact encoding only): what
         :meth:`solution` records from a record, built by the caller without the record
         (:func:`hexapose.replay.format.tick_values`, then :func:`~hexapose.replay.format.pack_tick`).

@@ -51,7 +51,7 @@ import sys
 import threading
 import time
 from collections import deque
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any, Iterable, Iterator, Mapping
 
 
 from . import format as fmt
@@ -246,7 +246,7 @@ class RecorderProcess:
             self._next_send = now + SEND_EVERY_S
             self.flush()
 
-    def tick(self, t_ns: int, row: bytes, pose: tuple[Sequence[float], Sequence[float]] | None = None) -> None:
+    def tick(self, t_ns: int, row: bytes, pose: tuple[Iterable[float], Iterable[float]] | None = None) -> None:
         """Record one tick's packed Ticks row (:meth:`Recorder.tick`), then hand the tick's
         records to the child.  Only a pose the child will write (one each TF_EVERY_NS) is
         converted and sent."""
