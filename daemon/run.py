@@ -966,15 +966,16 @@ class Daemon:
         if out.fresh:
             rx = out.newest_rx
             latency = t_ns - int(rx * 1e9) if math.isfinite(rx) else 0
-        if sol is None:
-            return fmt.tick_values(t_ns, self.state.diag.ticks, out.sample, out.status_code, valid=out.valid, continuity=out.continuity,
-                                   fresh=out.fresh, solved=False, solve_time_s=out.solve_time, latency_ns=latency,
-                                   age_s=out.age if math.isfinite(out.age) else None)
-        cost = sol.cost
+        status = method = worst = None
+        cost, dof = math.nan, None
+        if sol is not None:
+            status, method, worst, dof = sol.status.value, sol.method, sol.worst, len(sol.residuals) - 6
+            if math.isfinite(sol.cost):
+                cost = sol.cost
         return fmt.tick_values(t_ns, self.state.diag.ticks, out.sample, out.status_code, valid=out.valid, continuity=out.continuity,
-                               fresh=out.fresh, solved=True, solver_status=sol.status.value, method=sol.method,
-                               cost=cost if math.isfinite(cost) else math.nan, dof=len(sol.residuals) - 6, worst=sol.worst,
-                               solve_time_s=out.solve_time, latency_ns=latency, age_s=out.age if math.isfinite(out.age) else None)
+                               fresh=out.fresh, solved=sol is not None, solver_status=status, method=method, cost=cost, dof=dof,
+                               worst=worst, solve_time_s=out.solve_time, latency_ns=latency,
+                               age_s=out.age if math.isfinite(out.age) else None)
 
     def _periodic_steps(self) -> Iterator[None]:
         """Once a second: systemd STATUS= (when it changed) and a diagnostics record, in

@@ -778,6 +778,12 @@ def _u32_ns(seconds: Any) -> int:
     return min(NO_U32 - 1, max(0, int(round(seconds * 1e9))))
 
 
+def tf_due(t_ns: int, last_ns: int) -> bool:
+    """Whether a FrameTransform at log time `t_ns` is due, the last one written at `last_ns`
+    (at most one each :data:`TF_EVERY_NS`)."""
+    return t_ns - last_ns >= TF_EVERY_NS
+
+
 def tick_values(t_ns: int, tick: int, sample: int | None, status_code: int, *, valid: bool, continuity: bool, fresh: bool,
                 solved: bool, solver_status: str | None = None, method: str | None = None, cost: float = math.nan,
                 dof: int | None = None, worst: str | None = None, solve_time_s: float | None = None,

@@ -663,19 +663,18 @@ class Recorder:
                     self._flush_ticks()
                 if not ticks:
                     t0[2] = t
-                if type(rec) is bytes:  # tick(): the row packed by the caller, and a valid pose or None
+                if type(rec) is bytes:  # tick(): the row packed by the caller, and (position, quaternion) or None
                     ticks.append(rec)
-                    pose = item[3]
-                    position, quaternion = pose if pose else (None, None)
+                    tf = item[3]
                 else:
                     set_ns = self._pending_set if rec.get("fresh") else None
                     self._pending_set = None
                     ticks.append(fmt.pack_tick(fmt.tick_row(t, rec, set_ns)))
                     pose = rec.get("pose") if rec.get("valid", True) is not False else None
-                    position, quaternion = (pose["position"], pose["quaternion"]) if pose else (None, None)
-                if pose and t - self._tf_last >= fmt.TF_EVERY_NS:
+                    tf = (pose["position"], pose["quaternion"]) if pose else None
+                if tf is not None and fmt.tf_due(t, self._tf_last):
                     self._tf_last = t
-                    w.add_message(self._ch[fmt.TOPIC_TF], t, fmt.encode_tf(t, position, quaternion), t)
+                    w.add_message(self._ch[fmt.TOPIC_TF], t, fmt.encode_tf(t, *tf), t)
                     by[5] += 1
                 by[3] += 1
                 n += 1

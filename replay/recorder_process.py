@@ -253,7 +253,7 @@ class RecorderProcess:
         if self._accepting:
             self._take_single()
             if pose is not None:
-                if t_ns - self._tf_last >= fmt.TF_EVERY_NS:
+                if fmt.tf_due(t_ns, self._tf_last):
                     self._tf_last = t_ns
                     pose = ([float(x) for x in pose[0]], [float(x) for x in pose[1]])  # plain floats: marshal
                 else:
