@@ -497,24 +497,31 @@ def soaked_cpu(soak: Soaker, phases: dict[str, tuple[Mark, Mark]], input_times: 
             "daemon": daemon_per_tick * n_status}
 
 
-def wait_for_frame(channel: str, can_id: int, mask: int, timeout: float) -> bool:
-    """Whether a frame matching `can_id`/`mask` appears on `channel` within `timeout` s (a raw
-    CAN socket of its own: nothing else is started to see it)."""
-    import socket as so
+def raw_can_socket(channel: str, can_id: int, mask: int, fd: bool = False) -> Any:
+    """A raw CAN socket bound to `channel` whose kernel filter passes only `can_id`/`mask`
+    (`fd`: CAN FD frames too)."""
+    import socket as sk
 
-    s = so.socket(so.AF_CAN, so.SOCK_RAW, so.CAN_RAW)
+    s = sk.socket(sk.PF_CAN, sk.SOCK_RAW, sk.CAN_RAW)
+    s.setsockopt(sk.SOL_CAN_RAW, sk.CAN_RAW_FILTER, struct.pack("=II", can_id, mask))
+    if fd:
+        s.setsockopt(sk.SOL_CAN_RAW, sk.CAN_RAW_FD_FRAMES, 1)
+    s.bind((channel,))
+    return s
+
+
+def wait_for_frame(channel: str, can_id: int, mask: int, timeout: float) -> bool:
+    """Whether a frame matching `can_id`/`mask` (classic or FD) appears on `channel` within
+    `timeout` s (a socket of its own: nothing else is started to see it)."""
+    import socket as sk
+
+    s = raw_can_socket(channel, can_id, mask, fd=True)
     try:
-        s.setsockopt(so.SOL_CAN_RAW, so.CAN_RAW_FILTER, struct.pack("=II", can_id, mask))
-        try:
-            s.setsockopt(so.SOL_CAN_RAW, so.CAN_RAW_FD_FRAMES, 1)
-        except OSError:
-            pass
-        s.bind((channel,))
         s.settimeout(timeout)
         try:
             s.recv(72)
             return True
-        except (TimeoutError, so.timeout):
+        except sk.timeout:
             return False
     finally:
         s.close()
@@ -707,12 +714,8 @@ class StatusWatch:
     (50-200 frames/s: cheap even in User-Mode Linux).  Used to time a stall between two ticks."""
 
     def __init__(self, channel: str, lay: Layout):
-        import socket as sk
-
         self.lay = lay
-        self.sock = sk.socket(sk.PF_CAN, sk.SOCK_RAW, sk.CAN_RAW)
-        self.sock.setsockopt(sk.SOL_CAN_RAW, sk.CAN_RAW_FILTER, struct.pack("=II", lay.status_id, 0x7FF))
-        self.sock.bind((channel,))
+        self.sock = raw_can_socket(channel, lay.status_id, 0x7FF)
         self.valid = 0
         self.seen = 0
 
